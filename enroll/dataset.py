@@ -1,0 +1,288 @@
+"""The on-disk layout of enrolled objects: a contract for later stages and users' scripts.
+
+    <root>/<object>/object.json
+    <root>/<object>/seq_000/sequence.json, background/, color/, depth/, mask/, gt/ (simulated rig)
+    <root>/rig.json (calibration)
+
+`datasets/README.md` documents every field. A sequence is written into `seq_NNN.partial/` and
+renamed to `seq_NNN/` only after its last view is on disk, so a `seq_NNN/` is always complete.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+import re
+import shutil
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from enroll.devices.base import Intrinsics
+from enroll.errors import InvalidInputError, StorageError
+
+FORMAT_VERSION = 1
+_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$")
+_PNG_FAST = [cv2.IMWRITE_PNG_COMPRESSION, 1]  # level 1: ~3x faster than default, ~10 % larger
+
+
+def validate_object_name(name: str) -> str:
+    """Return `name` if it is a safe folder name, else raise InvalidInputError."""
+    if not _NAME_RE.match(name):
+        raise InvalidInputError(
+            f"invalid object name {name!r}: use 1-64 letters, digits, '_' or '-', "
+            "starting with a letter or digit (no path separators, spaces or '..')"
+        )
+    return name
+
+
+def now_iso() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+
+
+# ---------------------------------------------------------------- records
+
+
+@dataclass(frozen=True)
+class CameraRecord:
+    """Intrinsics of the colour image (depth aligned to it) and the depth unit."""
+
+    K: tuple[tuple[float, ...], ...]
+    width: int
+    height: int
+    depth_scale: float
+
+    @classmethod
+    def from_intrinsics(cls, intr: Intrinsics, depth_scale: float) -> CameraRecord:
+        return cls(tuple(map(tuple, intr.K.tolist())), intr.width, intr.height, float(depth_scale))
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        return Intrinsics.from_K(np.array(self.K), self.width, self.height)
+
+
+@dataclass(frozen=True)
+class ViewRecord:
+    """One stop of the plate. Paths are relative to the sequence folder."""
+
+    index: int
+    angle_rad: float  # measured by the encoder
+    timestamp: float
+    color: str
+    depth: str
+    mask: str
+
+
+@dataclass(frozen=True)
+class SequenceRecord:
+    complete: bool
+    camera: CameraRecord
+    T_cam_table: tuple[tuple[float, ...], ...] | None
+    backend: dict[str, dict[str, str]]
+    views: tuple[ViewRecord, ...]
+    created: str = field(default_factory=now_iso)
+    background: dict[str, str] = field(
+        default_factory=lambda: {"color": "background/color.png", "depth": "background/depth.png"}
+    )
+    format_version: int = FORMAT_VERSION
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> SequenceRecord:
+        cam = CameraRecord(**{**d["camera"], "K": tuple(map(tuple, d["camera"]["K"]))})
+        T = d.get("T_cam_table")
+        return cls(
+            complete=bool(d["complete"]),
+            camera=cam,
+            T_cam_table=None if T is None else tuple(map(tuple, T)),
+            backend=d.get("backend", {}),
+            views=tuple(ViewRecord(**v) for v in d["views"]),
+            created=d.get("created", ""),
+            background=d.get("background", {}),
+            format_version=int(d.get("format_version", FORMAT_VERSION)),
+        )
+
+    @property
+    def T_cam_table_array(self) -> np.ndarray | None:
+        """(4, 4) float64, or None before calibration."""
+        return None if self.T_cam_table is None else np.array(self.T_cam_table, dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class ObjectRecord:
+    name: str
+    class_id: int
+    created: str = field(default_factory=now_iso)
+    notes: str = ""
+    format_version: int = FORMAT_VERSION
+
+
+# ---------------------------------------------------------------- file helpers
+
+
+def write_json(path: Path, data: Any) -> None:
+    """Write JSON atomically (temp file + rename), so a crash never leaves half a file."""
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        tmp.write_text(json.dumps(data, indent=2) + "\n")
+        os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise StorageError(f"cannot write {path}: {e.strerror or e}") from e
+
+
+def read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError as e:
+        raise StorageError(f"missing file {path}") from e
+    except (OSError, json.JSONDecodeError) as e:
+        raise StorageError(f"cannot read {path}: {e}") from e
+
+
+def write_png(path: Path, image: np.ndarray) -> None:
+    """Write an 8-bit RGB (H, W, 3), 8-bit (H, W) or 16-bit (H, W) image as PNG.
+
+    Encodes in memory and writes with Python so that a full disk raises StorageError (cv2.imwrite
+    only returns False).
+    """
+    img = image[..., ::-1] if image.ndim == 3 else image  # RGB -> OpenCV's BGR
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img), _PNG_FAST)
+    if not ok:
+        raise StorageError(f"cannot encode {path.name} ({image.dtype}, {image.shape})")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path, "wb") as f:
+            f.write(buf.tobytes())
+    except OSError as e:
+        raise StorageError(f"cannot write {path}: {e.strerror or e}") from e
+
+
+def read_png(path: Path) -> np.ndarray:
+    """Read a PNG written by `write_png`: RGB (H, W, 3) uint8, or (H, W) uint8/uint16 as stored."""
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise StorageError(f"cannot read image {path}")
+    return img[..., ::-1].copy() if img.ndim == 3 else img
+
+
+# ---------------------------------------------------------------- folders
+
+
+@dataclass(frozen=True)
+class SequenceDir:
+    """A sequence folder, `seq_NNN/` (or its `.partial` twin while being written)."""
+
+    path: Path
+
+    @property
+    def index(self) -> int:
+        return int(self.path.name.split(".")[0].removeprefix("seq_"))
+
+    @property
+    def is_complete(self) -> bool:
+        """True for a renamed-into-place sequence whose sequence.json says complete."""
+        f = self.path / "sequence.json"
+        if self.path.suffix == ".partial" or not f.exists():
+            return False
+        try:
+            return bool(read_json(f).get("complete", False))
+        except StorageError:
+            return False
+
+    def record(self) -> SequenceRecord:
+        return SequenceRecord.from_json(read_json(self.path / "sequence.json"))
+
+    def write_record(self, rec: SequenceRecord) -> None:
+        write_json(self.path / "sequence.json", rec.to_json())
+
+    def load_color(self, view: ViewRecord) -> np.ndarray:
+        """(H, W, 3) uint8 RGB."""
+        return read_png(self.path / view.color)
+
+    def load_depth(self, view: ViewRecord) -> np.ndarray:
+        """(H, W) uint16 in units of camera.depth_scale, 0 = no depth."""
+        return read_png(self.path / view.depth)
+
+    def load_mask(self, view: ViewRecord) -> np.ndarray:
+        """(H, W) bool, True = object."""
+        return read_png(self.path / view.mask) > 127
+
+    def load_background(self) -> tuple[np.ndarray, np.ndarray]:
+        """(color (H, W, 3) uint8, depth (H, W) uint16) of the empty plate."""
+        return read_png(self.path / "background/color.png"), read_png(
+            self.path / "background/depth.png"
+        )
+
+    def load_ground_truth(self) -> dict[str, Any] | None:
+        """gt/poses.json of a simulated capture, or None for a real one."""
+        f = self.path / "gt" / "poses.json"
+        return read_json(f) if f.exists() else None
+
+    def load_gt_mask(self, index: int) -> np.ndarray:
+        """(H, W) bool ground-truth object mask of view `index` (simulated rig only)."""
+        return read_png(self.path / "gt" / "mask" / f"{index:03d}.png") > 127
+
+
+@dataclass(frozen=True)
+class ObjectDir:
+    """`<root>/<name>/`: one enrolled object."""
+
+    root: Path
+    name: str
+
+    def __post_init__(self) -> None:
+        validate_object_name(self.name)
+
+    @property
+    def path(self) -> Path:
+        return self.root / self.name
+
+    def sequence(self, index: int) -> SequenceDir:
+        return SequenceDir(self.path / f"seq_{index:03d}")
+
+    def partial(self, index: int) -> SequenceDir:
+        return SequenceDir(self.path / f"seq_{index:03d}.partial")
+
+    def sequences(self) -> list[SequenceDir]:
+        """Complete sequences, in index order."""
+        if not self.path.is_dir():
+            return []
+        seqs = [SequenceDir(p) for p in sorted(self.path.glob("seq_[0-9][0-9][0-9]"))]
+        return [s for s in seqs if s.is_complete]
+
+    def record(self) -> ObjectRecord | None:
+        f = self.path / "object.json"
+        return ObjectRecord(**read_json(f)) if f.exists() else None
+
+    def write_record(self, rec: ObjectRecord) -> None:
+        self.path.mkdir(parents=True, exist_ok=True)
+        write_json(self.path / "object.json", asdict(rec))
+
+    def commit_partial(self, index: int) -> SequenceDir:
+        """Rename `seq_NNN.partial/` into place as `seq_NNN/` (replacing an old one)."""
+        src, dst = self.partial(index).path, self.sequence(index).path
+        try:
+            if dst.exists():
+                shutil.rmtree(dst)
+            os.replace(src, dst)
+        except OSError as e:
+            raise StorageError(f"cannot move {src} into place: {e.strerror or e}") from e
+        return SequenceDir(dst)
+
+
+def list_objects(root: Path) -> list[ObjectDir]:
+    """Every object folder under `root` (those with an object.json), sorted by name."""
+    if not root.is_dir():
+        return []
+    out = []
+    for p in sorted(root.iterdir()):
+        if (p / "object.json").exists() and _NAME_RE.match(p.name):
+            out.append(ObjectDir(root, p.name))
+    return out

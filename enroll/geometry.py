@@ -1,0 +1,87 @@
+"""Rigid transforms and the one pose formula. Pure numpy.
+
+Naming: `T_a_b` is a (4, 4) homogeneous transform taking points in frame b to frame a
+(p_a = T_a_b @ p_b). Frames: cam (OpenCV camera), table (turntable: origin at the plate centre on
+its top surface, +z up along the axis), plate (the table frame turned by the measured angle),
+obj (the object frame chosen in alignment).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(4, 4) transform from a (3, 3) rotation and a (3,) translation."""
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = np.asarray(t, dtype=np.float64).reshape(3)
+    return T
+
+
+def inv_T(T: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid (4, 4) transform, without a general matrix inverse."""
+    R, t = T[:3, :3], T[:3, 3]
+    return make_T(R.T, -R.T @ t)
+
+
+def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply a (4, 4) transform to (N, 3) points; returns (N, 3)."""
+    points = np.asarray(points, dtype=np.float64)
+    return points @ T[:3, :3].T + T[:3, 3]
+
+
+def rot_z(theta: float) -> np.ndarray:
+    """(3, 3) rotation by `theta` radians about +z."""
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def rot_axis(axis: np.ndarray, theta: float) -> np.ndarray:
+    """(3, 3) rotation by `theta` about the (3,) `axis` (normalised here), Rodrigues."""
+    a = np.asarray(axis, dtype=np.float64)
+    a = a / np.linalg.norm(a)
+    K = skew(a)
+    return np.eye(3) + np.sin(theta) * K + (1.0 - np.cos(theta)) * (K @ K)
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """(3, 3) matrix [v]x with [v]x @ u = v x u."""
+    x, y, z = np.asarray(v, dtype=np.float64).reshape(3)
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def T_table_plate(theta: float) -> np.ndarray:
+    """(4, 4) pose of the plate frame in the table frame at measured plate angle `theta`."""
+    return make_T(rot_z(theta), np.zeros(3))
+
+
+def T_cam_plate(T_cam_table: np.ndarray, theta: float) -> np.ndarray:
+    """(4, 4) pose of the plate frame in the camera at plate angle `theta`."""
+    return T_cam_table @ T_table_plate(theta)
+
+
+def T_cam_obj(T_cam_table: np.ndarray, theta: float, T_obj_plate: np.ndarray) -> np.ndarray:
+    """The pose formula: the object's pose in the camera for a view at measured angle `theta`.
+
+        T_cam_obj = T_cam_table · Rz(θ) · inv(T_obj_plate)
+
+    `T_obj_plate` (4, 4) places the sequence's plate frame in the object frame (from alignment).
+    Every label enroll writes comes from this function.
+    """
+    return T_cam_plate(T_cam_table, theta) @ inv_T(T_obj_plate)
+
+
+def rotation_angle(R: np.ndarray) -> float:
+    """Angle in radians of a (3, 3) rotation, robust near 0 and π."""
+    c = (np.trace(R) - 1.0) / 2.0
+    return float(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def is_rigid(T: np.ndarray, atol: float = 1e-6) -> bool:
+    """True when T is a (4, 4) proper rigid transform."""
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.allclose(T[3], [0, 0, 0, 1], atol=atol):
+        return False
+    R = T[:3, :3]
+    return bool(np.allclose(R.T @ R, np.eye(3), atol=atol) and np.linalg.det(R) > 0)
