@@ -32,7 +32,7 @@ _PNG_FAST = [cv2.IMWRITE_PNG_COMPRESSION, 1]  # level 1: ~3x faster than default
 
 def validate_object_name(name: str) -> str:
     """Return `name` if it is a safe folder name, else raise InvalidInputError."""
-    if not _NAME_RE.match(name):
+    if not _NAME_RE.fullmatch(name):
         raise InvalidInputError(
             f"invalid object name {name!r}: use 1-64 letters, digits, '_' or '-', "
             "starting with a letter or digit (no path separators, spaces or '..')"
@@ -283,6 +283,6 @@ def list_objects(root: Path) -> list[ObjectDir]:
         return []
     out = []
     for p in sorted(root.iterdir()):
-        if (p / "object.json").exists() and _NAME_RE.match(p.name):
+        if (p / "object.json").exists() and _NAME_RE.fullmatch(p.name):
             out.append(ObjectDir(root, p.name))
     return out

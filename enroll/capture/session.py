@@ -1,0 +1,59 @@
+"""`enroll capture` as one library call: build the rig, check its calibration, capture, fuse clouds."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from enroll.capture.capture import (
+    CaptureConfig,
+    CaptureProgress,
+    CaptureResult,
+    capture_object,
+    plan_sequences,
+)
+from enroll.dataset import ObjectDir, validate_object_name
+from enroll.devices.base import Camera, Intrinsics
+from enroll.devices.select import RigOptions, make_rig
+
+log = logging.getLogger(__name__)
+
+
+def _rig_calibration(root: Path, opts: RigOptions, camera: Camera, intrinsics: Intrinsics) -> np.ndarray | None:
+    """T_cam_table from <root>/rig.json, checked against this camera; None on an uncalibrated mock."""
+    from enroll.calib import load_rig, rig_path  # calibration pulls in cv2.aruco; only needed here
+
+    if not rig_path(root).exists() and opts.backend == "mock":
+        log.warning("no rig.json: capturing without T_cam_table (run `enroll calibrate --backend mock`)")
+        return None
+    return load_rig(root, camera.describe(), intrinsics).T_cam_table_array
+
+
+def run_capture(
+    opts: RigOptions,
+    config: CaptureConfig,
+    ask: Callable[[str], None],
+    progress: CaptureProgress | None = None,
+) -> CaptureResult:
+    """Capture `config.object` on the rig `opts` describes; build each new sequence's cloud when
+    the rig is calibrated. Raises EnrollError subclasses for everything a user can fix."""
+    validate_object_name(config.object)
+    if not config.resume and not config.overwrite:
+        # Refuse before touching hardware, not after the user has placed the object.
+        plan_sequences(ObjectDir(config.root, config.object), config)
+    rig = make_rig(replace(opts, object=config.object), ask)
+    with rig:
+        probe = rig.camera.read()
+        T = _rig_calibration(config.root, opts, rig.camera, probe.intrinsics)
+        cfg = replace(config, T_cam_table=None if T is None else tuple(map(tuple, np.asarray(T).tolist())))
+        result = capture_object(rig, cfg, progress)
+    if T is not None:
+        from enroll.clouds import write_sequence_cloud
+
+        for seq in result.captured:
+            write_sequence_cloud(ObjectDir(config.root, config.object).sequence(seq.index))
+    return result

@@ -1,0 +1,226 @@
+"""The `enroll` command. Each subcommand is a dataclass: it parses, calls one library function and
+renders the result. Every EnrollError becomes one line on stderr and exit status 1."""
+
+from __future__ import annotations
+
+import logging
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Literal, Union
+
+import tyro
+from rich.console import Console
+from rich.logging import RichHandler
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from enroll.errors import EnrollError
+
+err = Console(stderr=True)
+out = Console()
+
+_Flag = tyro.conf.FlagCreatePairsOff
+
+
+@dataclass(frozen=True)
+class RigArgs:
+    """Which rig to drive."""
+
+    backend: Literal["auto", "real", "mock"] = "auto"
+    """auto: the real rig if a RealSense is connected; real: RealSense + Dynamixel; mock: the simulator."""
+    serial: str | None = None
+    """Real rig: serial number of the RealSense to use (default: the first one found)."""
+    playback: Path | None = None
+    """Real rig: replay a librealsense recording (.bag) instead of a live camera."""
+    port: str = "/dev/ttyUSB0"
+    """Real rig: serial port of the Dynamixel turntable."""
+    baudrate: int = 57600
+    servo_id: int = 1
+    gear_ratio: float = 1.0
+    """Motor turns per plate turn."""
+    depth_median: int = 1
+    """Real rig: median over this many depth frames per view (fewer holes, slower)."""
+    model: Path | None = None
+    """Mock rig: a textured OBJ/PLY/GLB to simulate instead of the built-in demo object."""
+    seed: int = 0
+    """Mock rig: the simulation's seed (the same seed gives the same rig and images)."""
+    width: int = 640
+    """Mock rig: image width in pixels."""
+    height: int = 480
+    """Mock rig: image height in pixels."""
+
+    def options(self, object_name: str = "epsom_salts"):  # -> RigOptions
+        from enroll.devices.select import RigOptions
+
+        return RigOptions(
+            backend=self.backend,
+            serial=self.serial,
+            playback=self.playback,
+            port=self.port,
+            baudrate=self.baudrate,
+            servo_id=self.servo_id,
+            gear_ratio=self.gear_ratio,
+            depth_median=self.depth_median,
+            object=object_name,
+            model=self.model,
+            seed=self.seed,
+            width=self.width,
+            height=self.height,
+        )
+
+
+def _asker(yes: bool):
+    """How a real rig's stage asks the person at the turntable."""
+
+    def ask(message: str) -> None:
+        if yes:
+            err.print(f"[dim]{message} (--yes: not waiting)[/dim]")
+            return
+        if not sys.stdin.isatty():
+            raise EnrollError(f"{message} — but there is no terminal to answer; pass --yes for scripts")
+        err.input(f"[bold]{message}[/bold] Press Enter when ready. ")
+
+    return ask
+
+
+def _progress() -> Progress:
+    return Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=err,
+        transient=False,
+    )
+
+
+@dataclass(frozen=True)
+class Capture:
+    """Capture an object: an empty-plate frame, then per sequence a resting pose and a full turn of the plate.
+
+    Writes <root>/<object>/seq_NNN/ (see datasets/README.md). Each sequence appears only once all its
+    views are on disk; --resume carries on after an interruption.
+    """
+
+    object: str
+    """Name of the object (1-64 letters, digits, '_' or '-'); with --backend mock, a demo object
+    (epsom_salts, hand_weight, reynolds_wrap, utility_brush) unless --model is given."""
+    root: Path = Path("datasets")
+    """Where enrolled objects live."""
+    sequences: int = 3
+    """Resting poses to capture."""
+    views: int = 20
+    """Stops of the plate per sequence, evenly spaced over one turn."""
+    resume: Annotated[bool, _Flag] = False
+    """Capture only the sequences that are not complete yet."""
+    overwrite: Annotated[bool, _Flag] = False
+    """Capture every sequence again, replacing complete ones."""
+    yes: Annotated[bool, _Flag] = False
+    """Do not wait at the placement prompts (for scripts)."""
+    turn_timeout: float = 10.0
+    """Seconds the plate may take for one turn step before it counts as stalled."""
+    rig: Annotated[RigArgs, tyro.conf.OmitArgPrefixes] = field(default_factory=RigArgs)
+
+    def run(self) -> None:
+        from enroll.capture.capture import CaptureConfig, SequenceResult
+        from enroll.capture.session import run_capture
+
+        if self.sequences < 1 or self.views < 1:
+            raise EnrollError("--sequences and --views must be at least 1")
+        config = CaptureConfig(
+            object=self.object,
+            root=self.root,
+            sequences=self.sequences,
+            views=self.views,
+            resume=self.resume,
+            overwrite=self.overwrite,
+            turn_timeout_s=self.turn_timeout,
+        )
+        with _progress() as bar:
+
+            class Shown:
+                task = None
+
+                def sequence_started(self, index: int, views: int) -> None:
+                    self.task = bar.add_task(f"sequence {index}", total=views)
+
+                def view_done(self, index: int, view: int, angle_rad: float) -> None:
+                    bar.advance(self.task)
+
+                def sequence_done(self, result: SequenceResult) -> None:
+                    pass
+
+            result = run_capture(self.rig.options(self.object), config, _asker(self.yes), Shown())
+        for s in result.captured:
+            out.print(f"[green]✓[/green] {s.path}  {s.views} views  {s.seconds:.1f} s")
+        if not result.captured:
+            out.print(f"nothing to do: all {self.sequences} sequences of {self.object} are complete")
+
+
+@dataclass(frozen=True)
+class Info:
+    """Show what is enrolled under the root and what each object still lacks."""
+
+    root: Path = Path("datasets")
+    """Where enrolled objects live."""
+
+    def run(self) -> None:
+        from enroll.info import summarize
+
+        s = summarize(self.root)
+        out.print(
+            f"root {s.root}: rig "
+            + ("[green]calibrated[/green]" if s.rig_calibrated else "[yellow]not calibrated[/yellow]"),
+            soft_wrap=True,
+        )
+        if not s.objects:
+            out.print("no objects enrolled yet: enroll capture --object NAME (--backend mock to try)")
+            return
+        t = Table("object", "class", "sequences", "views", "calibrated", "clouds", "aligned")
+        t.columns[0].no_wrap = True
+        for o in s.objects:
+            seqs = ", ".join(map(str, o.sequences)) or "-"
+            if o.interrupted:
+                seqs += f" (interrupted: {', '.join(map(str, o.interrupted))})"
+            t.add_row(
+                o.name,
+                str(o.class_id),
+                seqs,
+                str(o.views),
+                "yes" if o.calibrated else "no",
+                str(o.clouds),
+                "yes" if o.aligned else "no",
+            )
+        out.print(t)
+        for o in s.objects:
+            for step in o.missing:
+                out.print(f"{o.name} needs {step}", soft_wrap=True)
+
+
+Command = Union[
+    Annotated[Capture, tyro.conf.subcommand("capture")],
+    Annotated[Info, tyro.conf.subcommand("info")],
+]
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(
+        level=logging.WARNING,
+        format="%(message)s",
+        handlers=[RichHandler(console=err, show_path=False, show_time=False)],
+    )
+    cmd = tyro.cli(Command, args=argv, prog="enroll", description=__doc__)
+    try:
+        cmd.run()
+    except EnrollError as e:
+        err.print(f"[red]error:[/red] {e}", soft_wrap=True)
+        return 1
+    except KeyboardInterrupt:
+        err.print("[yellow]interrupted[/yellow]: nothing half-written is marked complete; --resume carries on")
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

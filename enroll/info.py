@@ -1,0 +1,83 @@
+"""What is enrolled under a root, and what each object still lacks."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from enroll.calib.rigfile import rig_path
+from enroll.dataset import ObjectDir, list_objects
+from enroll.errors import StorageError
+
+@dataclass(frozen=True)
+class ObjectSummary:
+    name: str
+    class_id: int
+    sequences: tuple[int, ...]  # indices of complete sequences
+    views: int  # over all complete sequences
+    interrupted: tuple[int, ...]  # sequences with a leftover .partial folder
+    calibrated: bool  # every complete sequence has T_cam_table
+    clouds: int  # complete sequences with cloud.ply
+    aligned: bool
+    model_cloud: bool
+    missing: tuple[str, ...]  # next steps, in order, as commands or plain words
+
+
+@dataclass(frozen=True)
+class RootSummary:
+    root: Path
+    rig_calibrated: bool
+    objects: tuple[ObjectSummary, ...]
+
+
+def summarize_object(obj: ObjectDir, expected_sequences: int = 3) -> ObjectSummary:
+    rec = obj.record()
+    seqs = obj.sequences()
+    records = []
+    for s in seqs:
+        try:
+            records.append(s.record())
+        except StorageError:
+            continue
+    interrupted = tuple(
+        int(p.name[4:7]) for p in sorted(obj.path.glob("seq_[0-9][0-9][0-9].partial"))
+    )
+    calibrated = bool(records) and all(r.T_cam_table is not None for r in records)
+    clouds = sum((s.path / "cloud.ply").exists() for s in seqs)
+    aligned = (obj.path / "alignment.json").exists()
+    model = (obj.path / "model.ply").exists()
+    missing: list[str] = []
+    if len(seqs) < expected_sequences:
+        flag = " --resume" if seqs or interrupted else ""
+        missing.append(
+            f"{expected_sequences - len(seqs)} sequence(s): enroll capture --object {obj.name}{flag}"
+        )
+    if seqs and not calibrated:
+        missing.append("calibration: enroll calibrate, then capture again with --overwrite")
+    elif seqs and clouds < len(seqs):
+        missing.append(f"clouds: enroll clouds --object {obj.name}")
+    if seqs and not aligned:
+        missing.append("alignment of the sequences (alignment.json)")
+    return ObjectSummary(
+        name=obj.name,
+        class_id=rec.class_id if rec else 0,
+        sequences=tuple(s.index for s in seqs),
+        views=sum(len(r.views) for r in records),
+        interrupted=interrupted,
+        calibrated=calibrated,
+        clouds=clouds,
+        aligned=aligned,
+        model_cloud=model,
+        missing=tuple(missing),
+    )
+
+
+def summarize(root: Path) -> RootSummary:
+    """Everything under `root`; an empty summary when nothing is there yet."""
+    if root.exists() and not root.is_dir():
+        raise StorageError(f"{root} is not a folder")
+    return RootSummary(
+        root=root,
+        rig_calibrated=rig_path(root).exists(),
+        objects=tuple(summarize_object(o) for o in list_objects(root)),
+    )

@@ -1,0 +1,68 @@
+"""The `enroll` command as a user meets it: one-line errors, exit codes, a mock run end to end."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from enroll.cli import main
+from enroll.dataset import ObjectDir
+
+SMALL = ["--backend", "mock", "--width", "160", "--height", "120"]
+
+
+def _run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.mark.parametrize("name", ["../evil", "a/b", "..", "has space"])
+def test_unsafe_object_names_are_refused_in_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], name: str
+) -> None:
+    code, out, err = _run(capsys, "capture", "--object", name, "--root", str(tmp_path), *SMALL, "--yes")
+    assert code == 1
+    assert "invalid object name" in err and "Traceback" not in err + out
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_no_real_rig_suggests_the_mock(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code, _, err = _run(capsys, "capture", "--object", "epsom_salts", "--root", str(tmp_path), "--yes")
+    assert code == 1
+    assert "--backend mock" in err and "Traceback" not in err
+
+
+def test_unknown_demo_object_names_the_demos(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code, _, err = _run(capsys, "capture", "--object", "teapot", "--root", str(tmp_path), *SMALL)
+    assert code == 1
+    assert "epsom_salts" in err and "--model" in err and "Traceback" not in err
+
+
+def test_mock_capture_then_info(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    args = ["capture", "--object", "hand_weight", "--root", str(tmp_path), *SMALL, "--sequences", "1", "--views", "3"]
+    code, out, err = _run(capsys, *args)
+    assert code == 0, err
+    assert "seq_000" in out
+    assert len(ObjectDir(tmp_path, "hand_weight").sequence(0).record().views) == 3
+
+    code, _, err = _run(capsys, *args)  # again: refused, the data is kept
+    assert code == 1 and "--overwrite" in err
+
+    code, out, _ = _run(capsys, "info", "--root", str(tmp_path))
+    assert code == 0
+    assert "hand_weight" in out and "not calibrated" in out
+
+
+def test_info_on_an_empty_root(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, _ = _run(capsys, "info", "--root", str(tmp_path / "nothing"))
+    assert code == 0 and "no objects enrolled yet" in out
+
+
+def test_help_explains_every_command(capsys: pytest.CaptureFixture[str]) -> None:
+    for cmd in ["capture", "info"]:
+        with pytest.raises(SystemExit) as e:
+            main([cmd, "--help"])
+        assert e.value.code == 0
+        assert "--root" in capsys.readouterr().out

@@ -1,0 +1,113 @@
+"""The on-disk contract: names, records, atomic writes, image round trips, full disk."""
+
+from __future__ import annotations
+
+import errno
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from enroll import dataset
+from enroll.dataset import (
+    CameraRecord,
+    ObjectDir,
+    ObjectRecord,
+    SequenceRecord,
+    ViewRecord,
+    list_objects,
+    read_png,
+    validate_object_name,
+    write_png,
+)
+from enroll.devices.base import Intrinsics
+from enroll.errors import InvalidInputError, StorageError
+
+
+@pytest.mark.parametrize("name", ["epsom_salts", "hand-weight", "A1", "x" * 64])
+def test_good_names(name: str) -> None:
+    assert validate_object_name(name) == name
+
+
+@pytest.mark.parametrize(
+    "name", ["", "..", "../x", "a/b", "a\\b", "-x", "_x", "a b", ".hidden", "x" * 65, "ü", "a\n"]
+)
+def test_bad_names(name: str) -> None:
+    with pytest.raises(InvalidInputError, match="invalid object name"):
+        validate_object_name(name)
+
+
+@given(st.text(max_size=80))
+def test_accepted_names_stay_inside_the_root(name: str) -> None:
+    try:
+        validate_object_name(name)
+    except InvalidInputError:
+        return
+    root = Path("/r")
+    assert (root / name).parent == root and name not in (".", "..")
+
+
+def _record() -> SequenceRecord:
+    intr = Intrinsics(64, 48, 60.0, 61.0, 31.5, 23.5)
+    views = tuple(
+        ViewRecord(i, 0.3 * i, 10.0 + i, f"color/{i:03d}.png", f"depth/{i:03d}.png", f"mask/{i:03d}.png")
+        for i in range(3)
+    )
+    T = tuple(map(tuple, np.eye(4).tolist()))
+    return SequenceRecord(True, CameraRecord.from_intrinsics(intr, 0.000125), T, {"camera": {"backend": "x"}}, views)
+
+
+def test_sequence_record_round_trips_through_json(tmp_path: Path) -> None:
+    obj = ObjectDir(tmp_path, "thing")
+    seq = obj.sequence(0)
+    seq.path.mkdir(parents=True)
+    rec = _record()
+    seq.write_record(rec)
+    back = seq.record()
+    assert back == rec
+    assert back.camera.intrinsics == Intrinsics(64, 48, 60.0, 61.0, 31.5, 23.5)
+    np.testing.assert_array_equal(back.T_cam_table_array, np.eye(4))
+
+
+def test_only_renamed_complete_sequences_count(tmp_path: Path) -> None:
+    obj = ObjectDir(tmp_path, "thing")
+    obj.write_record(ObjectRecord("thing", 1))
+    part = obj.partial(0)
+    part.path.mkdir(parents=True)
+    part.write_record(_record())
+    assert obj.sequences() == []  # a .partial folder is never complete
+    obj.commit_partial(0)
+    assert [s.index for s in obj.sequences()] == [0]
+    assert not part.path.exists()
+    assert [o.name for o in list_objects(tmp_path)] == ["thing"]
+
+
+def test_png_round_trips_rgb_depth_and_mask(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 256, (48, 64, 3), dtype=np.uint8)
+    depth = rng.integers(0, 65536, (48, 64), dtype=np.uint16)
+    mask = (rng.random((48, 64)) > 0.5).astype(np.uint8) * 255
+    for name, img in [("c.png", rgb), ("d.png", depth), ("m.png", mask)]:
+        write_png(tmp_path / "sub" / name, img)
+        back = read_png(tmp_path / "sub" / name)
+        assert back.dtype == img.dtype
+        np.testing.assert_array_equal(back, img)
+
+
+def test_full_disk_is_a_storage_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    real_open = open
+
+    def full_open(path, mode="r", *a, **k):  # type: ignore[no-untyped-def]
+        if "w" in mode:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real_open(path, mode, *a, **k)
+
+    monkeypatch.setattr("builtins.open", full_open)
+    with pytest.raises(StorageError, match="No space left"):
+        write_png(tmp_path / "x.png", np.zeros((4, 4), np.uint8))
+    monkeypatch.setattr(Path, "write_text", lambda *a, **k: (_ for _ in ()).throw(OSError(errno.ENOSPC, "No space left on device")))
+    with pytest.raises(StorageError, match="No space left"):
+        dataset.write_json(tmp_path / "x.json", {"a": 1})
+    assert not (tmp_path / "x.json").exists()
