@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Literal, Union
 
+import numpy as np
 import tyro
 from rich.console import Console
 from rich.logging import RichHandler
@@ -159,6 +160,56 @@ class Capture:
 
 
 @dataclass(frozen=True)
+class Calibrate:
+    """Calibrate the camera against the turntable with a ChArUco board lying on the plate.
+
+    Without --board-image: turns the plate through its stops, detects the board in each view,
+    fits the turntable axis and writes <root>/rig.json, which later captures use for every pose.
+    With --board-image PATH: only writes the printable board and exits.
+    """
+
+    root: Path = Path("datasets")
+    """Where rig.json is written."""
+    board_image: Path | None = None
+    """Write the board to print (PNG, ~300 dpi) to this path and stop."""
+    angles: int = 16
+    """Plate stops over one turn (at least 12 give a reliable axis)."""
+    yes: Annotated[bool, _Flag] = False
+    """Do not wait at the prompt to lay the board (for scripts)."""
+    rig: Annotated[RigArgs, tyro.conf.OmitArgPrefixes] = field(default_factory=RigArgs)
+
+    def run(self) -> None:
+        from enroll.calib import CalibConfig, write_board_image
+        from enroll.calib.session import run_calibration
+
+        config = CalibConfig(n_angles=self.angles)
+        if self.board_image is not None:
+            path = write_board_image(self.board_image, config.board)
+            w, h = config.board.sheet_size_m
+            out.print(
+                f"[green]✓[/green] {path}: print it at {w * 100:.1f} x {h * 100:.1f} cm "
+                f"(squares of {config.board.square_m * 1000:.0f} mm; measure one), lay it flat on the plate"
+            )
+            return
+        with _progress() as bar:
+            task = bar.add_task("calibrating", total=None)
+            run = run_calibration(
+                self.rig.options(), self.root, _asker(self.yes), config,
+                lambda done, total: bar.update(task, completed=done, total=total),
+            )
+        c = run.calibration
+        out.print(f"[green]✓[/green] {run.path}")
+        out.print(
+            f"  {c.n_views_used} views used, {c.n_views_skipped} skipped; reprojection RMS "
+            f"{c.reprojection_rms_px:.2f} px; axis wobble {c.axis_residuals.rot_max_deg:.3f} deg max; "
+            f"encoder offset {np.rad2deg(c.encoder.offset_rad):.3f} deg, scale {c.encoder.scale:.5f}",
+            soft_wrap=True,
+        )
+        for w in c.warnings:
+            out.print(f"[yellow]warning:[/yellow] {w}", soft_wrap=True)
+
+
+@dataclass(frozen=True)
 class Info:
     """Show what is enrolled under the root and what each object still lacks."""
 
@@ -199,6 +250,7 @@ class Info:
 
 
 Command = Union[
+    Annotated[Calibrate, tyro.conf.subcommand("calibrate")],
     Annotated[Capture, tyro.conf.subcommand("capture")],
     Annotated[Info, tyro.conf.subcommand("info")],
 ]
