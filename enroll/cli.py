@@ -18,8 +18,8 @@ from rich.table import Table
 
 from enroll.errors import EnrollError
 
-err = Console(stderr=True)
-out = Console()
+err = Console(stderr=True, soft_wrap=True)
+out = Console(soft_wrap=True)
 
 _Flag = tyro.conf.FlagCreatePairsOff
 

@@ -66,3 +66,40 @@ def test_help_explains_every_command(capsys: pytest.CaptureFixture[str]) -> None
             main([cmd, "--help"])
         assert e.value.code == 0
         assert "--root" in capsys.readouterr().out
+
+
+def test_board_image_is_written_for_printing(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from enroll.dataset import read_png
+
+    code, out, _ = _run(capsys, "calibrate", "--board-image", str(tmp_path / "board.png"))
+    assert code == 0 and "print it at" in out
+    img = read_png(tmp_path / "board.png")
+    assert img.ndim == 3 and min(img.shape[:2]) > 1000  # ~300 dpi
+    assert not (tmp_path / "rig.json").exists()
+
+
+def test_mock_calibration_then_capture_uses_it(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import numpy as np
+
+    rig = ["--backend", "mock"]  # 640x480: the board needs the pixels
+    code, out, err = _run(capsys, "calibrate", "--root", str(tmp_path), "--angles", "12", *rig)
+    assert code == 0, err
+    assert (tmp_path / "rig.json").exists() and "reprojection RMS" in out
+
+    code, _, err = _run(
+        capsys, "capture", "--object", "epsom_salts", "--root", str(tmp_path), *rig,
+        "--sequences", "1", "--views", "3",
+    )
+    assert code == 0, err
+    seq = ObjectDir(tmp_path, "epsom_salts").sequence(0)
+    T = seq.record().T_cam_table_array
+    T_true = np.array(seq.load_ground_truth()["T_cam_table"])
+    assert T is not None and np.abs(T[:3, 3] - T_true[:3, 3]).max() < 0.002
+    assert (seq.path / "cloud.ply").exists()
+
+    # another camera (a different simulated lens) must not use this calibration
+    code, _, err = _run(
+        capsys, "capture", "--object", "hand_weight", "--root", str(tmp_path),
+        "--backend", "mock", "--width", "160", "--height", "120", "--sequences", "1", "--views", "2",
+    )
+    assert code == 1 and "another camera" in err
