@@ -16,59 +16,18 @@ from rich.logging import RichHandler
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from enroll.devices.select import RigOptions
 from enroll.errors import EnrollError
+
+DESCRIPTION = (
+    "Teach a pose estimator a new object: calibrate the turntable, capture the object, see what is "
+    "enrolled. Add --backend mock to any command to use the simulated rig instead of hardware."
+)
 
 err = Console(stderr=True, soft_wrap=True)
 out = Console(soft_wrap=True)
 
 _Flag = tyro.conf.FlagCreatePairsOff
-
-
-@dataclass(frozen=True)
-class RigArgs:
-    """Which rig to drive."""
-
-    backend: Literal["auto", "real", "mock"] = "auto"
-    """auto: the real rig if a RealSense is connected; real: RealSense + Dynamixel; mock: the simulator."""
-    serial: str | None = None
-    """Real rig: serial number of the RealSense to use (default: the first one found)."""
-    playback: Path | None = None
-    """Real rig: replay a librealsense recording (.bag) instead of a live camera."""
-    port: str = "/dev/ttyUSB0"
-    """Real rig: serial port of the Dynamixel turntable."""
-    baudrate: int = 57600
-    servo_id: int = 1
-    gear_ratio: float = 1.0
-    """Motor turns per plate turn."""
-    depth_median: int = 1
-    """Real rig: median over this many depth frames per view (fewer holes, slower)."""
-    model: Path | None = None
-    """Mock rig: a textured OBJ/PLY/GLB to simulate instead of the built-in demo object."""
-    seed: int = 0
-    """Mock rig: the simulation's seed (the same seed gives the same rig and images)."""
-    width: int = 640
-    """Mock rig: image width in pixels."""
-    height: int = 480
-    """Mock rig: image height in pixels."""
-
-    def options(self, object_name: str = "epsom_salts"):  # -> RigOptions
-        from enroll.devices.select import RigOptions
-
-        return RigOptions(
-            backend=self.backend,
-            serial=self.serial,
-            playback=self.playback,
-            port=self.port,
-            baudrate=self.baudrate,
-            servo_id=self.servo_id,
-            gear_ratio=self.gear_ratio,
-            depth_median=self.depth_median,
-            object=object_name,
-            model=self.model,
-            seed=self.seed,
-            width=self.width,
-            height=self.height,
-        )
 
 
 def _asker(yes: bool):
@@ -121,7 +80,7 @@ class Capture:
     """Do not wait at the placement prompts (for scripts)."""
     turn_timeout: float = 10.0
     """Seconds the plate may take for one turn step before it counts as stalled."""
-    rig: Annotated[RigArgs, tyro.conf.OmitArgPrefixes] = field(default_factory=RigArgs)
+    rig: Annotated[RigOptions, tyro.conf.OmitArgPrefixes] = field(default_factory=RigOptions)
 
     def run(self) -> None:
         from enroll.capture.capture import CaptureConfig, SequenceResult
@@ -152,7 +111,7 @@ class Capture:
                 def sequence_done(self, result: SequenceResult) -> None:
                     pass
 
-            result = run_capture(self.rig.options(self.object), config, _asker(self.yes), Shown())
+            result = run_capture(self.rig, config, _asker(self.yes), Shown())
         for s in result.captured:
             out.print(f"[green]✓[/green] {s.path}  {s.views} views  {s.seconds:.1f} s")
         if not result.captured:
@@ -176,7 +135,7 @@ class Calibrate:
     """Plate stops over one turn (at least 12 give a reliable axis)."""
     yes: Annotated[bool, _Flag] = False
     """Do not wait at the prompt to lay the board (for scripts)."""
-    rig: Annotated[RigArgs, tyro.conf.OmitArgPrefixes] = field(default_factory=RigArgs)
+    rig: Annotated[RigOptions, tyro.conf.OmitArgPrefixes] = field(default_factory=RigOptions)
 
     def run(self) -> None:
         from enroll.calib import CalibConfig, write_board_image
@@ -194,7 +153,7 @@ class Calibrate:
         with _progress() as bar:
             task = bar.add_task("calibrating", total=None)
             run = run_calibration(
-                self.rig.options(), self.root, _asker(self.yes), config,
+                self.rig, self.root, _asker(self.yes), config,
                 lambda done, total: bar.update(task, completed=done, total=total),
             )
         c = run.calibration
@@ -262,7 +221,7 @@ def main(argv: list[str] | None = None) -> int:
         format="%(message)s",
         handlers=[RichHandler(console=err, show_path=False, show_time=False)],
     )
-    cmd = tyro.cli(Command, args=argv, prog="enroll", description=__doc__)
+    cmd = tyro.cli(Command, args=argv, prog="enroll", description=DESCRIPTION)
     try:
         cmd.run()
     except EnrollError as e:

@@ -45,7 +45,7 @@ def run_capture(
     if not config.resume and not config.overwrite:
         # Refuse before touching hardware, not after the user has placed the object.
         plan_sequences(ObjectDir(config.root, config.object), config)
-    rig = make_rig(replace(opts, object=config.object), ask)
+    rig = make_rig(opts, ask, config.object)
     with rig:
         probe = rig.camera.read()
         T = _rig_calibration(config.root, opts, rig.camera, probe.intrinsics)

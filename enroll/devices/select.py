@@ -18,27 +18,32 @@ Backend = Literal["auto", "real", "mock"]
 
 @dataclass(frozen=True)
 class RigOptions:
-    """How to reach the rig.
-
-    backend: "mock" is the simulator; "real" a RealSense camera and a Dynamixel turntable;
-    "auto" the real rig when a camera is found, else an error suggesting --backend mock.
-    """
+    """Which rig to drive: the real one (RealSense + Dynamixel) or the simulator."""
 
     backend: Backend = "auto"
-    # real rig
+    """auto: the real rig if a RealSense is connected; real: RealSense + Dynamixel; mock: the simulator."""
     serial: str | None = None
+    """Real rig: serial number of the RealSense to use (default: the first one found)."""
     playback: Path | None = None
+    """Real rig: replay a librealsense recording (.bag) instead of a live camera."""
     port: str = "/dev/ttyUSB0"
+    """Real rig: serial port of the Dynamixel turntable."""
     baudrate: int = 57600
+    """Real rig: the servo's baud rate."""
     servo_id: int = 1
+    """Real rig: the servo's Dynamixel id."""
     gear_ratio: float = 1.0
+    """Real rig: motor turns per plate turn."""
     depth_median: int = 1
-    # mock rig
-    object: str = "epsom_salts"
+    """Real rig: median over this many depth frames per view (fewer holes, slower)."""
     model: Path | None = None
+    """Mock rig: a textured OBJ/PLY/GLB to simulate instead of the built-in demo object."""
     seed: int = 0
+    """Mock rig: the simulation's seed (the same seed gives the same rig and images)."""
     width: int = 640
+    """Mock rig: image width in pixels."""
     height: int = 480
+    """Mock rig: image height in pixels."""
 
 
 def _real_rig(opts: RigOptions, ask: Callable[[str], None]) -> Rig:
@@ -57,7 +62,7 @@ def _real_rig(opts: RigOptions, ask: Callable[[str], None]) -> Rig:
     return Rig(camera, turntable, HumanStage(ask))
 
 
-def _mock_rig(opts: RigOptions) -> Rig:
+def _mock_rig(opts: RigOptions, object_name: str) -> Rig:
     from enroll.devices.base import Intrinsics
     from enroll.devices.mock import MockRigConfig, make_mock_rig
 
@@ -66,7 +71,7 @@ def _mock_rig(opts: RigOptions) -> Rig:
     f = base.fy * opts.height / base.height
     intr = Intrinsics(opts.width, opts.height, f, f, (opts.width - 1) / 2, (opts.height - 1) / 2)
     return make_mock_rig(
-        MockRigConfig(object=opts.object, model=opts.model, seed=opts.seed, intrinsics=intr)
+        MockRigConfig(object=object_name, model=opts.model, seed=opts.seed, intrinsics=intr)
     )
 
 
@@ -80,10 +85,11 @@ def real_rig_present() -> bool:
         return False
 
 
-def make_rig(opts: RigOptions, ask: Callable[[str], None]) -> Rig:
-    """Build (not connect) the rig. `ask` is how a real rig's stage asks the person for help."""
+def make_rig(opts: RigOptions, ask: Callable[[str], None], object_name: str = "epsom_salts") -> Rig:
+    """Build (not connect) the rig. `ask` is how a real rig's stage asks the person for help;
+    `object_name` is the demo object the mock rig simulates when `opts.model` is not given."""
     if opts.backend == "mock":
-        return _mock_rig(opts)
+        return _mock_rig(opts, object_name)
     if opts.backend == "auto" and opts.playback is None and not real_rig_present():
         raise DeviceNotFoundError(
             "no RealSense camera found (is it plugged in, and is pyrealsense2 installed?); "
