@@ -1,0 +1,51 @@
+"""The mock rig's configuration: one frozen record, everything deterministic for its seed."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from enroll.devices.base import Intrinsics
+
+# The SR300's colour stream at 640x480 (fx = fy ~ 615 px), depth aligned to it.
+SR300_COLOR_640x480 = Intrinsics(width=640, height=480, fx=615.0, fy=615.0, cx=319.5, cy=239.5)
+
+
+@dataclass(frozen=True)
+class MockRigConfig:
+    """A simulated turntable rig.
+
+    object: demo object name (see DEMO_OBJECTS); ignored when `model` is given.
+    model: a textured mesh file (OBJ/PLY/GLB, metres) to put on the plate instead.
+    noise: False gives an ideal sensor (exact depth wherever a surface is hit, clean colour).
+    camera_distance_m / camera_elevation_deg: camera centre to plate centre, looking down at it.
+    encoder_noise_rad: std of the encoder's error on top of its 4096-tick quantisation.
+    settle_noise_rad: std of where the plate really stops relative to the goal.
+    disconnect_after_frames: the camera raises DeviceDisconnectedError after this many reads.
+    stall_at_rad: a rotation crossing this (unwrapped) angle stops there with DeviceTimeoutError.
+    realtime: rotate_to sleeps as long as the simulated motion takes.
+    light_position_m: point light in the table frame.
+    backdrop_rgb: the cloth behind the plate, sRGB in [0, 1] (mottled around this colour).
+    projector_offset_m: the IR projector in the camera frame (its shadows have no depth).
+    """
+
+    object: str = "epsom_salts"
+    model: Path | None = None
+    seed: int = 0
+    intrinsics: Intrinsics = SR300_COLOR_640x480
+    depth_scale: float = 0.000125
+    noise: bool = True
+    camera_distance_m: float = 0.55
+    camera_elevation_deg: float = 35.0
+    encoder_noise_rad: float = 0.0003
+    settle_noise_rad: float = 0.0005
+    encoder_ticks_per_rev: int = 4096
+    turntable_speed_rad_s: float = 1.5
+    disconnect_after_frames: int | None = None
+    stall_at_rad: float | None = None
+    realtime: bool = False
+    fps: float = 30.0
+    placement_jitter_m: float = 0.015
+    light_position_m: tuple[float, float, float] = (0.30, -0.40, 0.90)
+    backdrop_rgb: tuple[float, float, float] = (0.33, 0.47, 0.52)
+    projector_offset_m: tuple[float, float, float] = (0.025, 0.0, 0.0)
