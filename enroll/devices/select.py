@@ -25,7 +25,7 @@ class RigOptions:
     serial: str | None = None
     """Real rig: serial number of the RealSense to use (default: the first one found)."""
     playback: Path | None = None
-    """Real rig: replay a librealsense recording (.bag) instead of a live camera."""
+    """Real rig: replay a librealsense recording (.db3, or .bag from older SDKs) instead of a live camera."""
     port: str = "/dev/ttyUSB0"
     """Real rig: serial port of the Dynamixel turntable."""
     baudrate: int = 57600

@@ -1,0 +1,485 @@
+"""An Intel RealSense camera (SR300 by default, D400 too) as an `enroll.devices.base.Camera`.
+
+One code path serves a live camera, a recording and a software device: a `rs.pipeline` is
+configured, started, and its framesets are aligned to colour with `rs.align(rs.stream.color)`.
+The intrinsics are those of the colour stream (which the aligned depth shares); the depth scale is
+the depth sensor's.
+
+pyrealsense2 is imported lazily (in `connect()` / `find_cameras()`), so enroll works without it.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from enroll.devices.base import Intrinsics, RGBDFrame
+from enroll.devices.realsense.config import RealSenseConfig
+from enroll.devices.realsense.processing import (
+    COLOR_FORMATS,
+    DEPTH_FORMATS,
+    StreamMode,
+    choose_mode,
+    median_depth,
+    to_rgb,
+)
+from enroll.errors import (
+    DeviceBusyError,
+    DeviceDisconnectedError,
+    DeviceError,
+    DeviceNotFoundError,
+    DeviceTimeoutError,
+    InvalidInputError,
+    MissingExtraError,
+)
+
+log = logging.getLogger(__name__)
+
+# read() waits in slices this long so that a removed device or an ended recording is noticed
+# promptly instead of after the whole timeout.
+_POLL_MS = 50
+# After a recording reports it stopped, frames still in the pipeline get this long to come out.
+_END_GRACE_MS = 300
+
+_NO_CAMERA_HINT = "to try enroll without hardware use --backend mock"
+
+
+def import_rs() -> Any:
+    """The pyrealsense2 module, or MissingExtraError."""
+    try:
+        import pyrealsense2 as rs
+    except ImportError as exc:
+        raise MissingExtraError("pyrealsense2", "realsense") from exc
+    return rs
+
+
+def _info(rs: Any, dev: Any, key: str, default: str = "unknown") -> str:
+    info = getattr(rs.camera_info, key)
+    try:
+        return str(dev.get_info(info)) if dev.supports(info) else default
+    except RuntimeError:
+        return default
+
+
+def find_cameras(context: Any | None = None) -> list[dict[str, str]]:
+    """The RealSense cameras connected now: [{"serial", "name", "product_line", "firmware"}].
+
+    Raises MissingExtraError when pyrealsense2 is not installed.
+    """
+    rs = import_rs()
+    try:
+        ctx = context if context is not None else rs.context()
+        devices = list(ctx.query_devices())
+    except RuntimeError as exc:  # e.g. no permission on the USB devices
+        raise DeviceError(f"could not list RealSense cameras: {exc}") from exc
+    found = []
+    for dev in devices:
+        found.append(
+            {
+                "serial": _info(rs, dev, "serial_number"),
+                "name": _info(rs, dev, "name"),
+                "product_line": _info(rs, dev, "product_line"),
+                "firmware": _info(rs, dev, "firmware_version"),
+            }
+        )
+    return found
+
+
+def _stream_modes(rs: Any, dev: Any) -> list[StreamMode]:
+    """Every colour and depth video mode the device's sensors offer."""
+    names = {rs.stream.color: "color", rs.stream.depth: "depth"}
+    modes = []
+    for sensor in dev.query_sensors():
+        for p in sensor.get_stream_profiles():
+            stream = names.get(p.stream_type())
+            if stream is None or not p.is_video_stream_profile():
+                continue
+            v = p.as_video_stream_profile()
+            fmt = str(p.format()).rsplit(".", 1)[-1]
+            modes.append(StreamMode(stream, v.width(), v.height(), fmt, p.fps()))
+    return modes
+
+
+def _is_busy(exc: BaseException) -> bool:
+    """Whether a start failure means someone else holds the device: EBUSY from the kernel, or
+    librealsense's "open(...) failed. UVC device is streaming!" (another pipeline in this
+    process; a software device says the same)."""
+    text = str(exc).lower()
+    return any(
+        s in text for s in ("busy", "errno=16", "errno: 16", "is streaming", "already opened")
+    )
+
+
+class RealSenseCamera:
+    """A RealSense camera whose depth is aligned to its colour image.
+
+    context: an `rs.context` to look for devices in (default: a new one).
+    device: an already made `rs.device` to stream from instead of searching the context, e.g. a
+        `rs.software_device` in tests. (In pyrealsense2 2.59 `software_device.add_to(ctx)` does not
+        make the device visible to `ctx.query_devices()`, so the pipeline is pointed at it with
+        `pipeline.set_device`.) Everything after the device choice is the same code.
+    """
+
+    def __init__(
+        self, config: RealSenseConfig | None = None, context: Any | None = None, device: Any = None
+    ) -> None:
+        self.config = config or RealSenseConfig()
+        self._ctx = context
+        self._given_device = device
+        self._rs: Any = None
+        self._pipe: Any = None
+        self._align: Any = None
+        self._device: Any = None
+        self._playback: Any = None
+        self._intrinsics: Intrinsics | None = None
+        self._depth_scale: float | None = None
+        self._color_fmt = "rgb8"
+        self._modes: dict[str, StreamMode] = {}
+        self._removed = threading.Event()
+        self._playback_ended = threading.Event()
+        self._frames_read = 0
+        self._description: dict[str, str] = {}
+
+    # -- connect ---------------------------------------------------------------------------
+
+    def connect(self) -> None:
+        """Open the camera (or recording), start both streams and let auto-exposure settle.
+
+        Raises MissingExtraError, DeviceNotFoundError, DeviceBusyError, InvalidInputError (no such
+        mode, bad recording) or DeviceTimeoutError (no frames during warm-up).
+        """
+        if self._pipe is not None:
+            return
+        rs = self._rs = import_rs()
+        if self._ctx is None:
+            self._ctx = rs.context()
+        self._removed.clear()
+        self._playback_ended.clear()
+        self._frames_read = 0
+
+        cfg = rs.config()
+        pipe = rs.pipeline(self._ctx)
+        playback = self.config.playback
+        if playback is not None:
+            self._configure_playback(rs, cfg, pipe, Path(playback))
+        else:
+            dev = self._select_device(rs)
+            if self._given_device is not None:
+                pipe.set_device(dev)
+            self._configure_live(rs, cfg, dev)
+
+        try:
+            profile = pipe.start(cfg)
+        except RuntimeError as exc:
+            self.close()  # drops the devices-changed callback
+            raise self._start_error(exc) from exc
+        self._pipe = pipe
+        try:
+            self._after_start(rs, profile)
+        except BaseException:
+            self.close()
+            raise
+
+    def _select_device(self, rs: Any) -> Any:
+        serial = self.config.serial
+        if self._given_device is not None:
+            dev = self._given_device
+            got = _info(rs, dev, "serial_number", "")
+            if serial is not None and got != serial:
+                raise DeviceNotFoundError(
+                    f"the given RealSense device has serial {got!r}, not {serial!r}"
+                )
+            return dev
+        try:
+            devices = list(self._ctx.query_devices())
+        except RuntimeError as exc:
+            raise DeviceError(f"could not list RealSense cameras: {exc}") from exc
+        if not devices:
+            raise DeviceNotFoundError(
+                "no RealSense camera found (is it plugged in, with a USB 3 cable?); "
+                + _NO_CAMERA_HINT
+            )
+        if serial is None:
+            return devices[0]
+        for dev in devices:
+            if _info(rs, dev, "serial_number", "") == serial:
+                return dev
+        others = ", ".join(_info(rs, d, "serial_number") for d in devices)
+        raise DeviceNotFoundError(
+            f"no RealSense camera with serial {serial} (connected: {others}); " + _NO_CAMERA_HINT
+        )
+
+    def _configure_live(self, rs: Any, cfg: Any, dev: Any) -> None:
+        c = self.config
+        modes = _stream_modes(rs, dev)
+        color = choose_mode(modes, "color", c.color_size, c.fps, COLOR_FORMATS)
+        depth = choose_mode(modes, "depth", c.depth_size, c.fps, DEPTH_FORMATS)
+        for m, want in ((color, c.color_size), (depth, c.depth_size)):
+            if m.fps != c.fps:
+                log.warning(
+                    "%s %dx%d is not offered at %d fps; using %s", m.stream, *want, c.fps, m
+                )
+        serial = _info(rs, dev, "serial_number", "")
+        if serial:
+            cfg.enable_device(serial)
+        color_fmt = getattr(rs.format, color.fmt)
+        cfg.enable_stream(rs.stream.color, color.width, color.height, color_fmt, color.fps)
+        cfg.enable_stream(rs.stream.depth, depth.width, depth.height, rs.format.z16, depth.fps)
+        self._device = dev
+        self._modes = {"color": color, "depth": depth}
+        # Unplugging shows up as a devices-changed event on the context (not for a given device).
+        if self._given_device is None:
+            self._ctx.set_devices_changed_callback(self._on_devices_changed)
+
+    def _configure_playback(self, rs: Any, cfg: Any, pipe: Any, path: Path) -> None:
+        if not path.is_file():
+            raise InvalidInputError(f"recording not found: {path}")
+        cfg.enable_device_from_file(str(path), repeat_playback=False)
+        # The recording decides the modes; only the stream types are asked for.
+        cfg.enable_stream(rs.stream.color)
+        cfg.enable_stream(rs.stream.depth)
+        try:
+            # Resolving opens the file now, so real time can be switched off before the first
+            # frame: in real time a frame the reader is not waiting for is dropped. start() reuses
+            # this device.
+            dev = cfg.resolve(rs.pipeline_wrapper(pipe)).get_device()
+        except RuntimeError as exc:
+            raise InvalidInputError(
+                f"{path} is not a usable librealsense recording (.bag/.db3 with colour and "
+                f"depth): {exc}"
+            ) from exc
+        pb = dev.as_playback()
+        pb.set_real_time(False)
+        pb.set_status_changed_callback(self._on_playback_status)
+        # The callback lives only as long as this wrapper object does.
+        self._playback = pb
+        self._device = dev
+
+    def _start_error(self, exc: RuntimeError) -> Exception:
+        if self.config.playback is not None:
+            return InvalidInputError(
+                f"{self.config.playback} is not a usable librealsense recording (.bag/.db3 with "
+                f"colour and depth): {exc}"
+            )
+        if _is_busy(exc):
+            return DeviceBusyError(
+                f"the RealSense camera is in use by another program (close realsense-viewer or "
+                f"other enroll runs): {exc}"
+            )
+        if "no device connected" in str(exc).lower():
+            return DeviceNotFoundError(f"the RealSense camera went away: {exc}; " + _NO_CAMERA_HINT)
+        return DeviceError(f"could not start the RealSense camera: {exc}")
+
+    def _after_start(self, rs: Any, profile: Any) -> None:
+        dev = profile.get_device()
+        self._device = dev
+        if self.config.playback is not None:
+            pb = dev.as_playback()
+            if pb.is_real_time():  # start() opened the file anew after all
+                log.warning("replaying %s in real time: frames may drop", self.config.playback)
+                pb.set_real_time(False)
+                pb.set_status_changed_callback(self._on_playback_status)
+                self._playback = pb
+        color_p = profile.get_stream(rs.stream.color).as_video_stream_profile()
+        depth_p = profile.get_stream(rs.stream.depth).as_video_stream_profile()
+        self._color_fmt = str(color_p.format()).rsplit(".", 1)[-1]
+        if self._color_fmt not in COLOR_FORMATS:
+            raise InvalidInputError(f"enroll cannot read a {self._color_fmt} colour stream")
+        self._modes = {
+            "color": StreamMode(
+                "color", color_p.width(), color_p.height(), self._color_fmt, color_p.fps()
+            ),
+            "depth": StreamMode("depth", depth_p.width(), depth_p.height(), "z16", depth_p.fps()),
+        }
+        # Depth is aligned to colour, so the colour stream's intrinsics describe both images.
+        ci = color_p.get_intrinsics()
+        self._intrinsics = Intrinsics(ci.width, ci.height, ci.fx, ci.fy, ci.ppx, ci.ppy)
+        if any(abs(c) > 1e-6 for c in ci.coeffs):
+            log.warning(
+                "the colour stream reports %s distortion %s; enroll assumes none",
+                ci.model, list(ci.coeffs),
+            )
+        self._depth_scale = self._sensor_depth_scale(rs, dev)
+        self._align = rs.align(rs.stream.color)
+        self._description = {
+            "backend": "realsense",
+            "name": _info(rs, dev, "name"),
+            "serial": _info(rs, dev, "serial_number"),
+            "firmware": _info(rs, dev, "firmware_version"),
+            "product_line": _info(rs, dev, "product_line"),
+            "color": str(self._modes["color"]),
+            "depth": str(self._modes["depth"]),
+        }
+        if self.config.playback is not None:
+            self._description["playback"] = str(self.config.playback)
+            self._description["product_line"] = f"playback: {Path(self.config.playback).name}"
+        else:
+            # Auto-exposure needs a second or so of frames before the colour is usable.
+            for _ in range(self.config.warmup_frames):
+                self._next_frameset()
+        log.info("RealSense %s streaming: %s", self._description["name"], self._modes)
+
+    def _sensor_depth_scale(self, rs: Any, dev: Any) -> float | None:
+        """Metres per depth unit from the depth sensor, or None to take it from the frames."""
+        try:
+            return float(dev.first_depth_sensor().get_depth_scale())
+        except RuntimeError:
+            pass
+        for sensor in dev.query_sensors():
+            try:
+                if sensor.supports(rs.option.depth_units):
+                    return float(sensor.get_option(rs.option.depth_units))
+            except RuntimeError:
+                continue
+        return None
+
+    # -- callbacks (SDK threads) ------------------------------------------------------------
+
+    def _on_devices_changed(self, event: Any) -> None:
+        dev = self._device
+        try:
+            if dev is not None and event.was_removed(dev):
+                log.warning("the RealSense camera was unplugged")
+                self._removed.set()
+        except RuntimeError:
+            pass
+
+    def _on_playback_status(self, status: Any) -> None:
+        if self._rs is not None and status == self._rs.playback_status.stopped:
+            self._playback_ended.set()
+
+    # -- read ------------------------------------------------------------------------------
+
+    def _disconnected(self) -> DeviceDisconnectedError:
+        if self.config.playback is not None and self._playback_ended.is_set():
+            return DeviceDisconnectedError(
+                f"the recording {self.config.playback} has no more frames "
+                f"({self._frames_read} read)"
+            )
+        return DeviceDisconnectedError("the RealSense camera was disconnected")
+
+    def _device_gone(self) -> bool:
+        if self._removed.is_set():
+            return True
+        try:
+            return self._device is not None and not self._device.is_connected()
+        except RuntimeError:
+            return True
+
+    def _next_frameset(self) -> tuple[Any, Any]:
+        """The next aligned (depth_frame, color_frame), waiting at most `timeout_ms`."""
+        if self._pipe is None:
+            raise DeviceError("the RealSense camera is not connected; call connect() first")
+        timeout_s = self.config.timeout_ms / 1000.0
+        deadline = time.monotonic() + timeout_s
+        ended_at: float | None = None
+        while True:
+            if self._removed.is_set():
+                raise self._disconnected()
+            now = time.monotonic()
+            if self._playback_ended.is_set():
+                ended_at = now if ended_at is None else ended_at
+                if now - ended_at > _END_GRACE_MS / 1000.0:
+                    raise self._disconnected()
+            if now >= deadline:
+                if self._device_gone():
+                    raise self._disconnected()
+                raise DeviceTimeoutError(
+                    f"no frame from the RealSense camera within {self.config.timeout_ms} ms"
+                )
+            wait_ms = max(1, min(_POLL_MS, int((deadline - now) * 1000)))
+            try:
+                ok, frames = self._pipe.try_wait_for_frames(wait_ms)
+            except RuntimeError as exc:
+                if self._device_gone() or self._playback_ended.is_set():
+                    raise self._disconnected() from exc
+                raise DeviceError(f"the RealSense camera failed: {exc}") from exc
+            if not ok:
+                continue
+            aligned = self._align.process(frames)
+            depth, color = aligned.get_depth_frame(), aligned.get_color_frame()
+            if not depth or not color:
+                # A partial set (one stream started late); wait for a complete one.
+                continue
+            self._frames_read += 1
+            return depth, color
+
+    def read(self) -> RGBDFrame:
+        """The next frame: colour, and depth aligned to it (median of `depth_median` frames)."""
+        depths: list[np.ndarray] = []
+        color_f = depth_f = None
+        for _ in range(self.config.depth_median):
+            depth_f, color_f = self._next_frameset()
+            # Copy: the SDK recycles frame buffers once the frame object is released.
+            depths.append(np.array(depth_f.get_data(), dtype=np.uint16, copy=True))
+        assert color_f is not None and depth_f is not None
+        color = to_rgb(np.asanyarray(color_f.get_data()), self._color_fmt)
+        depth = depths[0] if len(depths) == 1 else median_depth(np.stack(depths))
+        if self._depth_scale is None:
+            self._depth_scale = float(depth_f.get_units())
+        intr = self._intrinsics
+        assert intr is not None
+        if color.shape[:2] != (intr.height, intr.width) or depth.shape != color.shape[:2]:
+            raise DeviceError(
+                f"the RealSense frame has shape colour {color.shape}, depth {depth.shape}; "
+                f"expected {intr.height}x{intr.width}"
+            )
+        return RGBDFrame(
+            color=color,
+            depth=depth,
+            intrinsics=intr,
+            depth_scale=self._depth_scale,
+            timestamp=float(color_f.get_timestamp()) / 1000.0,
+        )
+
+    # -- close / describe ------------------------------------------------------------------
+
+    def close(self) -> None:
+        """Stop streaming. Idempotent."""
+        pipe, self._pipe = self._pipe, None
+        if pipe is not None:
+            try:
+                pipe.stop()
+            except RuntimeError as exc:  # already stopped by a removal or the end of a recording
+                log.debug("pipeline.stop(): %s", exc)
+        if self._ctx is not None and self._given_device is None and self._rs is not None:
+            try:
+                self._ctx.set_devices_changed_callback(lambda event: None)
+            except RuntimeError:
+                pass
+        self._align = None
+        self._playback = None
+
+    def describe(self) -> dict[str, str]:
+        """backend, name, serial, firmware, product_line (or 'playback: <file>'), stream modes."""
+        if self._description:
+            return dict(self._description)
+        c = self.config
+        d = {
+            "backend": "realsense",
+            "name": "RealSense (not connected)",
+            "serial": c.serial or "first found",
+            "firmware": "unknown",
+            "product_line": "unknown",
+        }
+        if c.playback is not None:
+            d["product_line"] = f"playback: {Path(c.playback).name}"
+            d["playback"] = str(c.playback)
+        return d
+
+    @property
+    def depth_scale(self) -> float | None:
+        """Metres per depth unit (known after connect(), or after the first read())."""
+        return self._depth_scale
+
+    def __enter__(self) -> RealSenseCamera:
+        self.connect()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
