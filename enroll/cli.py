@@ -169,6 +169,38 @@ class Calibrate:
 
 
 @dataclass(frozen=True)
+class Clouds:
+    """Fuse each complete sequence of an object into seq_NNN/cloud.ply (plate frame) and, once the
+    object is aligned (alignment.json), its model cloud model.ply (object frame).
+
+    enroll capture does this by itself on a calibrated rig; run it again after changing masks or
+    the alignment.
+    """
+
+    object: str
+    """Name of the object."""
+    root: Path = Path("datasets")
+    """Where enrolled objects live."""
+
+    def run(self) -> None:
+        from enroll.clouds import write_object_clouds
+        from enroll.dataset import ObjectDir
+
+        obj = ObjectDir(self.root, self.object)
+        with _progress() as bar:
+            task = bar.add_task("fusing", total=None)
+            result = write_object_clouds(
+                obj, progress=lambda done, total: bar.update(task, completed=done, total=total)
+            )
+        for p in result.sequences:
+            out.print(f"[green]✓[/green] {p}")
+        if result.model is not None:
+            out.print(f"[green]✓[/green] {result.model}")
+        else:
+            out.print("no alignment.json yet: the model cloud comes after aligning the sequences")
+
+
+@dataclass(frozen=True)
 class Info:
     """Show what is enrolled under the root and what each object still lacks."""
 
@@ -211,6 +243,7 @@ class Info:
 Command = Union[
     Annotated[Calibrate, tyro.conf.subcommand("calibrate")],
     Annotated[Capture, tyro.conf.subcommand("capture")],
+    Annotated[Clouds, tyro.conf.subcommand("clouds")],
     Annotated[Info, tyro.conf.subcommand("info")],
 ]
 

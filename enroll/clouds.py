@@ -318,3 +318,29 @@ def write_model_cloud(
 ) -> Path:
     """Compute `model_cloud` and write `<object>/model.ply`; returns the path."""
     return write_cloud(obj.path / MODEL_FILE, model_cloud(obj, alignment, config, T_cam_table))
+
+
+@dataclass(frozen=True)
+class ObjectClouds:
+    sequences: tuple[Path, ...]  # the cloud.ply written for each complete sequence
+    model: Path | None  # model.ply, when the object is aligned
+
+
+def write_object_clouds(
+    obj: ObjectDir, config: CloudConfig = CloudConfig(), progress: Progress | None = None
+) -> ObjectClouds:
+    """(Re)build every complete sequence's cloud.ply and, once alignment.json exists, model.ply.
+
+    progress(done, total) counts sequences. Raises EnrollError when the object has no complete
+    sequence or one lacks T_cam_table.
+    """
+    seqs = obj.sequences()
+    if not seqs:
+        raise EnrollError(f"{obj.name} has no complete sequence under {obj.root}")
+    paths = []
+    for i, seq in enumerate(seqs):
+        paths.append(write_sequence_cloud(seq, config=config))
+        if progress is not None:
+            progress(i + 1, len(seqs))
+    aligned = (obj.path / ALIGNMENT_FILE).exists()
+    return ObjectClouds(tuple(paths), write_model_cloud(obj, config=config) if aligned else None)

@@ -55,13 +55,18 @@ def test_mock_capture_then_info(tmp_path: Path, capsys: pytest.CaptureFixture[st
     assert "hand_weight" in out and "not calibrated" in out
 
 
+def test_clouds_of_an_unknown_object_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code, _, err = _run(capsys, "clouds", "--object", "nothing", "--root", str(tmp_path))
+    assert code == 1 and "no complete sequence" in err and "Traceback" not in err
+
+
 def test_info_on_an_empty_root(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     code, out, _ = _run(capsys, "info", "--root", str(tmp_path / "nothing"))
     assert code == 0 and "no objects enrolled yet" in out
 
 
 def test_help_explains_every_command(capsys: pytest.CaptureFixture[str]) -> None:
-    for cmd in ["capture", "info"]:
+    for cmd in ["calibrate", "capture", "clouds", "info"]:
         with pytest.raises(SystemExit) as e:
             main([cmd, "--help"])
         assert e.value.code == 0
@@ -96,6 +101,10 @@ def test_mock_calibration_then_capture_uses_it(tmp_path: Path, capsys: pytest.Ca
     T_true = np.array(seq.load_ground_truth()["T_cam_table"])
     assert T is not None and np.abs(T[:3, 3] - T_true[:3, 3]).max() < 0.002
     assert (seq.path / "cloud.ply").exists()
+    (seq.path / "cloud.ply").unlink()
+    code, out, err = _run(capsys, "clouds", "--object", "epsom_salts", "--root", str(tmp_path))
+    assert code == 0, err
+    assert (seq.path / "cloud.ply").exists() and "no alignment.json yet" in out
 
     # another camera (a different simulated lens) must not use this calibration
     code, _, err = _run(
