@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 import open3d as o3d
 
+from enroll.capture.masks import WORK_HEIGHT_M, WORK_RADIUS_M
 from enroll.dataset import ObjectDir, SequenceDir, ViewRecord, read_json
 from enroll.devices.base import Intrinsics
 from enroll.errors import EnrollError, StorageError
@@ -64,8 +65,8 @@ class CloudConfig:
     min_depth_m: float = 0.1
     max_depth_m: float = 2.0
     min_height_m: float = 0.003
-    max_height_m: float | None = 0.40
-    max_radius_m: float | None = 0.16
+    max_height_m: float | None = WORK_HEIGHT_M
+    max_radius_m: float | None = WORK_RADIUS_M
     outlier_neighbors: int = 20
     outlier_std: float = 2.0
     normal_radius_m: float = 0.008

@@ -33,11 +33,6 @@ from enroll.errors import DeviceError, StorageError
 
 log = logging.getLogger(__name__)
 
-# The issue's default plate: the mask keeps only what stands on it.
-PLATE_RADIUS_M = 0.16
-PLATE_VOLUME_HEIGHT_M = 0.40
-
-
 @dataclass(frozen=True)
 class CaptureConfig:
     """What to capture and where.
@@ -173,7 +168,7 @@ def capture_object(
 
     volume = None
     if config.T_cam_table is not None:
-        volume = PlateVolume(np.array(config.T_cam_table), PLATE_RADIUS_M, PLATE_VOLUME_HEIGHT_M)
+        volume = PlateVolume(np.array(config.T_cam_table))
     masker = MaskMaker(
         background.color,
         background.depth,

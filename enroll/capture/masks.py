@@ -1,0 +1,503 @@
+"""Object masks by background subtraction against an empty-plate frame.
+
+A pixel is *object* when it lies in the volume above the plate (when a `PlateVolume` is given)
+and
+
+- its depth is valid and closer than the background's by more than a noise-aware margin
+  (`MaskConfig.margin`), or
+- its depth is valid and only a little closer (`MaskConfig.weak_margin`: the bottom millimetres of
+  an object standing on the plate) and its colour differs from the background's, or
+- its depth is missing (shiny, black or steep surfaces; the SR300 also drops pixels at depth jumps,
+  i.e. on object edges) and its colour differs from the background's,
+
+where a colour change that looks like a shadow (darker by the factor this view's cast shadow
+shows, same chromaticity) does not count, nor the one-pixel halo the lens blur paints just outside
+a silhouette. The raw pixels are then cleaned: a small opening, the largest group of components
+(parts a few pixels apart count as one), a closing, and holes filled except hole pixels that depth
+says are background, so a real see-through gap stays open.
+
+Depth decides wherever it is valid: the plate turns between the background frame (angle 0) and
+the views, so a textured plate changes colour while its depth stays, and the object's shadow on the
+plate darkens the colour while the depth stays; both are background by depth.
+
+Without a `PlateVolume` (rig not calibrated yet) nothing restricts where the object may be beyond
+the depth and colour tests, the optional `MaskConfig.max_depth_m` cut and the largest-group step:
+new valid depth where the background had none (e.g. an object seen against a backdrop out of the
+depth range) counts as object. With one, a pixel with depth counts only if its 3-D point is inside
+the volume, and a pixel without depth only if its viewing ray passes through the volume (the
+object could be anywhere along it).
+
+Large frames are processed at a reduced *work* resolution (every `step`-th depth pixel, colour
+area-averaged) and the mask is upsampled bilinearly; see `MaskConfig.max_work_width`.
+
+All images are indexed [row, column]; colour is RGB uint8 (H, W, 3); depth is uint16 (H, W) in
+units of `depth_scale` metres with 0 = no depth, registered to colour; K is the (3, 3) colour
+camera matrix.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from enroll.errors import InvalidInputError
+
+log = logging.getLogger(__name__)
+
+_U16_MAX = np.iinfo(np.uint16).max
+# Pixel sizes in MaskConfig are for this focal length (the SR300's colour stream at 640x480): an
+# object's image grows with the focal length, so the sizes scale with it.
+_REF_FOCAL_PX = 615.0
+
+
+@dataclass(frozen=True)
+class MaskConfig:
+    """Thresholds of the background subtraction.
+
+    Depth: object where closer than the background depth z by `margin(z)` =
+    `base_margin_m + k_sigma * sigma(z)`, with the SR300-like noise model
+    sigma(z) = sigma_ref_m * (z / z_ref_m)**2; closer by only `weak_margin(z)` =
+    `weak_margin_m + weak_k_sigma * sigma(z)` counts when the colour differs too.
+
+    Colour: the sum over R, G, B of |colour - gain * background| (0..765), `gain` a per-channel
+    exposure gain estimated from pixels that depth says are background (`compensate_exposure`).
+    Above `color_threshold` a pixel differs; above only `color_threshold_low` it differs where
+    such pixels form regions at least 3 pixels wide (an opening), which finds faint surfaces
+    (shaded foil on a grey plate) but not scattered noise. `trim_halo` drops colour-only outline
+    pixels whose difference is under half of their neighbours' (a blur halo, not the object).
+
+    Shadows: a colour change is a shadow when the pixel is darker by a factor in
+    [shadow_min_ratio, shadow_max_ratio] and, with that factor undone, no channel differs by
+    more than `shadow_chroma_tol` levels. With `learn_shadow_band` the factor's range is learnt
+    per view from the cast shadow where depth is valid (background by depth, darker): its 2nd to
+    95th percentile widened by `shadow_band_pad`, inside the configured range; this needs
+    `shadow_min_samples_px` such pixels, else the configured range holds. That keeps a shaded
+    shiny grey object (no depth, a bit darker than the plate behind it) from passing as shadow
+    when the real shadows are much darker.
+
+    Cleaning: `open_px` is in work-resolution pixels (it removes per-pixel noise); the other
+    sizes (`close_px`, `group_px`, `min_area_px`, `shadow_min_samples_px`) are for a focal length
+    of 615 px (the SR300's 640x480 colour stream) and scale with the work resolution's. A largest group under `min_area_px` gives
+    an empty mask. `max_work_width`: wider frames are processed at 1/step resolution,
+    step = ceil(width / max_work_width).
+
+    `volume_min_height_m`: with a PlateVolume, points lower than this above the plate top are not
+    object. `max_depth_m`: valid depth beyond this is never object (None: no limit).
+    """
+
+    base_margin_m: float = 0.003
+    k_sigma: float = 3.0
+    sigma_ref_m: float = 0.001
+    z_ref_m: float = 0.5
+    weak_margin_m: float = 0.001
+    weak_k_sigma: float = 1.5
+    color_threshold: int = 45
+    color_threshold_low: int | None = 20
+    compensate_exposure: bool = True
+    shadow_min_ratio: float = 0.3
+    shadow_max_ratio: float = 0.97
+    shadow_chroma_tol: float = 14.0
+    trim_halo: bool = True
+    learn_shadow_band: bool = True
+    shadow_band_pad: float = 0.04
+    shadow_min_samples_px: int = 150
+    open_px: int = 3
+    close_px: int = 7
+    group_px: int = 7
+    min_area_px: int = 150
+    fill_holes: bool = True
+    max_work_width: int = 960
+    volume_min_height_m: float = 0.0
+    max_depth_m: float | None = None
+
+    def margin(self, z_m: np.ndarray) -> np.ndarray:
+        """Depth margin in metres for background depth `z_m` (any shape, metres)."""
+        z = np.asarray(z_m, dtype=np.float64)
+        return self.base_margin_m + self.k_sigma * self.sigma_ref_m * (z / self.z_ref_m) ** 2
+
+    def weak_margin(self, z_m: np.ndarray) -> np.ndarray:
+        """The smaller margin (metres) above which a colour change confirms the object."""
+        z = np.asarray(z_m, dtype=np.float64)
+        return self.weak_margin_m + self.weak_k_sigma * self.sigma_ref_m * (z / self.z_ref_m) ** 2
+
+
+#: The space above the plate that may hold the object, in the table frame. Wider than a 0.15 m
+#: plate, since long objects (a brush's handle) overhang it. Masks and clouds both keep to it.
+WORK_RADIUS_M = 0.25
+WORK_HEIGHT_M = 0.40
+
+
+@dataclass(frozen=True)
+class PlateVolume:
+    """The volume above the plate, known once the rig is calibrated.
+
+    T_cam_table: (4, 4) pose of the table frame (origin at the plate centre on its top surface,
+    +z up) in the camera frame. The volume is the cylinder 0 < z_table < height_m,
+    x_table**2 + y_table**2 < radius_m**2.
+    """
+
+    T_cam_table: np.ndarray
+    radius_m: float = WORK_RADIUS_M
+    height_m: float = WORK_HEIGHT_M
+
+    def __post_init__(self) -> None:
+        T = np.asarray(self.T_cam_table, dtype=np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise InvalidInputError(
+                f"PlateVolume.T_cam_table must be a finite (4, 4) matrix, got {T.shape}"
+            )
+        if not (self.radius_m > 0 and self.height_m > 0):
+            raise InvalidInputError(
+                f"PlateVolume needs a positive radius and height, got {self.radius_m}, "
+                f"{self.height_m}"
+            )
+
+
+def _check_frame(
+    name: str, color: np.ndarray, depth: np.ndarray, shape: tuple[int, int] | None
+) -> None:
+    if (
+        not isinstance(color, np.ndarray)
+        or color.dtype != np.uint8
+        or color.ndim != 3
+        or color.shape[2] != 3
+    ):
+        raise InvalidInputError(
+            f"{name} colour must be an (H, W, 3) uint8 array, got "
+            f"{getattr(color, 'dtype', type(color).__name__)} {getattr(color, 'shape', '')}"
+        )
+    if not isinstance(depth, np.ndarray) or depth.dtype != np.uint16 or depth.ndim != 2:
+        raise InvalidInputError(
+            f"{name} depth must be an (H, W) uint16 array, got "
+            f"{getattr(depth, 'dtype', type(depth).__name__)} {getattr(depth, 'shape', '')}"
+        )
+    if depth.shape != color.shape[:2]:
+        raise InvalidInputError(
+            f"{name} colour {color.shape[:2]} and depth {depth.shape} differ in size"
+        )
+    if shape is not None and depth.shape != shape:
+        raise InvalidInputError(f"{name} frame is {depth.shape}, the background is {shape}")
+
+
+def _ellipse(size: int) -> np.ndarray | None:
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size)) if size >= 2 else None
+
+
+def _volume_depth_interval(
+    volume: PlateVolume, K: np.ndarray, us: np.ndarray, vs: np.ndarray, min_height_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-pixel z-depth interval [lo, hi] (metres) where the pixel's ray is inside the volume.
+
+    us (W',), vs (H',): full-resolution pixel coordinates of the sampled columns and rows.
+    Returns two (H', W') float64 arrays; lo > hi where the ray misses the volume. The volume is a
+    convex cylinder, so each ray's part inside it is one interval; z-depth is the ray parameter
+    because the ray direction K^-1 [u, v, 1] has unit z.
+    """
+    T = np.asarray(volume.T_cam_table, dtype=np.float64)
+    R, t = T[:3, :3], T[:3, 3]
+    o = -R.T @ t  # camera centre in the table frame
+    Kinv = np.linalg.inv(np.asarray(K, dtype=np.float64))
+    uu, vv = np.meshgrid(us.astype(np.float64), vs.astype(np.float64))
+    rays_cam = np.stack([uu, vv, np.ones_like(uu)], axis=-1) @ Kinv.T  # (H', W', 3), z = 1
+    w = rays_cam @ R  # = (R^T @ ray)^T: directions in the table frame
+    wx, wy, wz = w[..., 0], w[..., 1], w[..., 2]
+
+    lo = np.zeros(uu.shape)
+    hi = np.full(uu.shape, np.inf)
+    # slab min_height < z_table < height
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s1 = (min_height_m - o[2]) / wz
+        s2 = (volume.height_m - o[2]) / wz
+    flat = np.abs(wz) < 1e-12
+    inside_slab = min_height_m < o[2] < volume.height_m
+    lo = np.where(flat, lo, np.maximum(lo, np.minimum(s1, s2)))
+    hi = np.where(flat, np.where(inside_slab, hi, -np.inf), np.minimum(hi, np.maximum(s1, s2)))
+    # infinite cylinder x^2 + y^2 < r^2: a s^2 + b s + c < 0
+    a = wx * wx + wy * wy
+    b = 2.0 * (o[0] * wx + o[1] * wy)
+    c = o[0] ** 2 + o[1] ** 2 - volume.radius_m**2
+    disc = b * b - 4.0 * a * c
+    with np.errstate(divide="ignore", invalid="ignore"):
+        sq = np.sqrt(np.maximum(disc, 0.0))
+        c1 = (-b - sq) / (2.0 * a)
+        c2 = (-b + sq) / (2.0 * a)
+    vertical = a < 1e-12
+    miss = ~vertical & (disc <= 0)
+    lo = np.where(vertical, np.where(c < 0, lo, np.inf), np.maximum(lo, c1))
+    hi = np.where(vertical, hi, np.minimum(hi, c2))
+    lo = np.where(miss, np.inf, lo)
+    return lo, hi
+
+
+class MaskMaker:
+    """Background subtraction against one empty-plate frame, with the per-background work done once.
+
+    bg_color (H, W, 3) uint8 RGB and bg_depth (H, W) uint16 (0 = none) are the empty plate at
+    angle 0; K (3, 3) the colour camera matrix; depth_scale metres per depth unit. Call with a
+    view's colour and depth (same size and types) to get its (H, W) bool mask.
+
+    `step` is the work resolution's subsampling (1 = full resolution), `shape` the (H, W) of the
+    frames it accepts. Raises InvalidInputError on bad arrays, K or depth_scale.
+    """
+
+    def __init__(
+        self,
+        bg_color: np.ndarray,
+        bg_depth: np.ndarray,
+        K: np.ndarray,
+        depth_scale: float,
+        config: MaskConfig = MaskConfig(),
+        volume: PlateVolume | None = None,
+    ) -> None:
+        _check_frame("background", bg_color, bg_depth, None)
+        K = np.asarray(K, dtype=np.float64)
+        if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+            raise InvalidInputError(f"K must be a finite (3, 3) matrix, got shape {K.shape}")
+        if not (depth_scale > 0 and math.isfinite(depth_scale)):
+            raise InvalidInputError(f"depth_scale must be positive, got {depth_scale}")
+        self.config = config
+        self.volume = volume
+        self.shape: tuple[int, int] = bg_depth.shape  # type: ignore[assignment]
+        H, W = self.shape
+        self.step = max(1, math.ceil(W / max(1, config.max_work_width)))
+        s = self.step
+        bgd = np.ascontiguousarray(bg_depth[::s, ::s])
+        self._work_shape = bgd.shape
+        self._bg_color = self._down_color(bg_color)
+
+        # "closer than the background": object where 0 < d < thr (thr = MAX where no bg depth)
+        z_bg = bgd.astype(np.float64) * depth_scale
+
+        def closer_than(margin_m: np.ndarray) -> np.ndarray:
+            thr = np.where(bgd > 0, bgd - np.ceil(margin_m / depth_scale), _U16_MAX)
+            return np.clip(thr, 1, _U16_MAX).astype(np.float64)
+
+        thr = closer_than(config.margin(z_bg))
+        thr_weak = np.maximum(closer_than(config.weak_margin(z_bg)), thr)
+        # depth-confident background: valid, not closer than the weak margin (bg depth valid)
+        self._bg_thr = thr_weak.astype(np.uint16)
+        lower = np.ones(self._work_shape, dtype=np.float64)
+        upper = thr  # exclusive
+        upper_weak = thr_weak
+        ray_ok = np.ones(self._work_shape, dtype=bool)
+        if config.max_depth_m is not None:
+            upper = np.minimum(upper, np.floor(config.max_depth_m / depth_scale) + 1)
+            upper_weak = np.minimum(upper_weak, np.floor(config.max_depth_m / depth_scale) + 1)
+        if volume is not None:
+            lo, hi = _volume_depth_interval(
+                volume, K, np.arange(W)[::s], np.arange(H)[::s], config.volume_min_height_m
+            )
+            ray_ok = lo < hi
+            with np.errstate(invalid="ignore", over="ignore"):
+                lower = np.maximum(lower, np.where(ray_ok, np.ceil(lo / depth_scale), _U16_MAX))
+                vol_upper = np.where(ray_ok, np.floor(hi / depth_scale) + 1, 0)
+                upper = np.minimum(upper, vol_upper)
+                upper_weak = np.minimum(upper_weak, vol_upper)
+        self._obj_lower = np.clip(lower, 1, _U16_MAX).astype(np.uint16)
+        self._obj_upper = np.clip(upper, 0, _U16_MAX).astype(np.uint16)
+        # between upper and upper_weak: object only if the colour agrees
+        self._weak_upper = np.clip(upper_weak, 0, _U16_MAX).astype(np.uint16)
+        self._ray_ok = ray_ok.astype(np.uint8) * 255
+
+        # exposure gain is estimated on a sparse grid of background pixels
+        gh, gw = self._work_shape
+        gs = max(1, int(math.sqrt(gh * gw / 4000)))
+        self._grid = (slice(gs // 2, None, gs), slice(gs // 2, None, gs))
+        self._bg_grid = self._bg_color[self._grid].reshape(-1, 3).astype(np.float32)
+
+        scale = float(K[0, 0]) / s / _REF_FOCAL_PX
+        # the opening removes per-pixel noise, whose size does not grow with the focal length
+        self._open = _ellipse(config.open_px | 1)
+        self._close = _ellipse(max(1, round(config.close_px * scale)) | 1)
+        self._group = _ellipse(max(1, round(config.group_px * scale)) | 1)
+        self._min_area = config.min_area_px * scale * scale
+        self._min_shadow_samples = max(20, config.shadow_min_samples_px * scale * scale)
+        # at a reduced resolution a 3x3 opening would cut the thin shaded bands it should keep
+        self._open_low = cv2.getStructuringElement(cv2.MORPH_RECT, (3, 3) if s == 1 else (2, 2))
+        self._cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+
+    # ------------------------------------------------------------ helpers
+
+    def _down_color(self, color: np.ndarray) -> np.ndarray:
+        if self.step == 1:
+            return color
+        h, w = self._work_shape
+        return cv2.resize(color, (w, h), interpolation=cv2.INTER_AREA)
+
+    def _gain(self, color_w: np.ndarray, depth_bg: np.ndarray) -> np.ndarray:
+        """(3,) per-channel exposure gain of the view relative to the background."""
+        sel = depth_bg[self._grid].reshape(-1) > 0
+        c = color_w[self._grid].reshape(-1, 3)[sel].astype(np.float32)
+        b = self._bg_grid[sel]
+        ok = (b.min(axis=1) > 15) & (b.max(axis=1) < 245) & (c.max(axis=1) < 250)
+        if ok.sum() < 50:
+            return np.ones(3)
+        g = np.median(c[ok] / b[ok], axis=0)
+        return np.clip(g, 0.5, 2.0).astype(np.float64)
+
+    # ------------------------------------------------------------ the mask
+
+    def __call__(self, color: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        """(H, W) bool object mask of a view: colour (H, W, 3) uint8, depth (H, W) uint16."""
+        _check_frame("view", color, depth, self.shape)
+        cfg = self.config
+        s = self.step
+        d = depth if s == 1 else np.ascontiguousarray(depth[::s, ::s])
+        c = self._down_color(color)
+
+        depth_bg = cv2.compare(d, self._bg_thr, cv2.CMP_GE)  # valid, not closer than bg
+        above_lower = cv2.compare(d, self._obj_lower, cv2.CMP_GE)
+        obj = cv2.bitwise_and(above_lower, cv2.compare(d, self._obj_upper, cv2.CMP_LT))
+        weak = cv2.bitwise_and(above_lower, cv2.compare(d, self._weak_upper, cv2.CMP_LT))
+
+        # colour where depth is missing
+        bgc = self._bg_color
+        if cfg.compensate_exposure:
+            g = self._gain(c, depth_bg)
+            if np.any(np.abs(g - 1.0) > 0.01):
+                bgc = cv2.multiply(bgc, (float(g[0]), float(g[1]), float(g[2]), 0.0))
+        diff = cv2.transform(
+            cv2.absdiff(c, bgc), np.ones((1, 3))
+        )  # saturating sum of |dR|+|dG|+|dB|
+        no_depth = cv2.compare(d, 0, cv2.CMP_EQ)
+        low = cfg.color_threshold if cfg.color_threshold_low is None else cfg.color_threshold_low
+        col = cv2.compare(diff, low, cv2.CMP_GT)
+        col = cv2.bitwise_and(col, cv2.bitwise_or(cv2.bitwise_and(no_depth, self._ray_ok), weak))
+        col = cv2.bitwise_and(col, cv2.bitwise_not(obj))  # the depth test already has these
+        idx = np.flatnonzero(col)
+        if idx.size:
+            band = self._shadow_band(c, bgc, depth_bg)
+            shadow = self._is_shadow(c.reshape(-1, 3)[idx], bgc.reshape(-1, 3)[idx], band)
+            col.reshape(-1)[idx[shadow]] = 0
+            if low < cfg.color_threshold:
+                strong = cv2.bitwise_and(col, cv2.compare(diff, cfg.color_threshold, cv2.CMP_GT))
+                col = cv2.bitwise_or(strong, cv2.morphologyEx(col, cv2.MORPH_OPEN, self._open_low))
+            if cfg.trim_halo:
+                col = self._trim_halo(col, obj, diff)
+        raw = cv2.bitwise_or(obj, col)
+
+        mask = self._clean(raw, depth_bg)
+        if s == 1:
+            return mask > 0
+        H, W = self.shape
+        return cv2.resize(mask, (W, H), interpolation=cv2.INTER_LINEAR) > 127
+
+    def _trim_halo(self, col: np.ndarray, obj: np.ndarray, diff: np.ndarray) -> np.ndarray:
+        """Drop colour-only pixels on the outline that are mostly background (lens-blur halo).
+
+        A pixel just outside a silhouette takes a fraction w < 1/2 of the object's colour from
+        the blur, so its difference is below half the largest one nearby; one inside has w > 1/2.
+        """
+        cand = cv2.bitwise_or(col, obj)
+        outline = cv2.bitwise_and(col, cv2.bitwise_not(cv2.erode(cand, self._cross)))
+        near_max = cv2.dilate(diff, self._cross)
+        faint = cv2.compare(cv2.add(diff, diff), near_max, cv2.CMP_LT)
+        return cv2.bitwise_and(col, cv2.bitwise_not(cv2.bitwise_and(outline, faint)))
+
+    def _shadow_band(
+        self, c: np.ndarray, bgc: np.ndarray, depth_bg: np.ndarray
+    ) -> tuple[float, float]:
+        """(lo, hi) darkening factor of shadows in this view; see MaskConfig.learn_shadow_band."""
+        cfg = self.config
+        band = (cfg.shadow_min_ratio, cfg.shadow_max_ratio)
+        if not cfg.learn_shadow_band:
+            return band
+        # every other pixel is plenty for two percentiles
+        sub = (slice(None, None, 2), slice(None, None, 2))
+        gc = cv2.cvtColor(np.ascontiguousarray(c[sub]), cv2.COLOR_RGB2GRAY).astype(np.float32)
+        gb = cv2.cvtColor(np.ascontiguousarray(bgc[sub]), cv2.COLOR_RGB2GRAY).astype(np.float32)
+        # darker by clearly more than noise: dark, noisy pixels (the plate's side) would widen it
+        sel = (
+            (depth_bg[sub] > 0)
+            & (gc < np.minimum(0.92 * gb, gb - 12.0))
+            & (gc > cfg.shadow_min_ratio * gb)
+        )
+        ratio = gc[sel] / gb[sel]
+        if 4 * ratio.size < self._min_shadow_samples:
+            return band
+        lo, hi = np.percentile(ratio, [2.0, 95.0])
+        return (
+            max(cfg.shadow_min_ratio, float(lo) - cfg.shadow_band_pad),
+            min(cfg.shadow_max_ratio, float(hi) + cfg.shadow_band_pad),
+        )
+
+    def _is_shadow(self, c: np.ndarray, b: np.ndarray, band: tuple[float, float]) -> np.ndarray:
+        """(N,) bool: colour c (N, 3) is background b (N, 3) darkened by a factor in `band`."""
+        cfg = self.config
+        cf = c.astype(np.float32)
+        bf = b.astype(np.float32)
+        ratio = (cf.sum(axis=1) + 1.0) / (bf.sum(axis=1) + 1.0)
+        resid = np.abs(cf - ratio[:, None] * bf).max(axis=1)
+        return (
+            (ratio >= band[0])
+            & (ratio <= band[1])
+            & (resid <= cfg.shadow_chroma_tol * np.maximum(ratio, 0.5))
+        )
+
+    def _clean(self, raw: np.ndarray, depth_bg: np.ndarray) -> np.ndarray:
+        """uint8 0/255 (work resolution): opening, largest group, closing, holes filled.
+
+        Parts closer than `group_px` count as one (the largest group is kept): a shaded shiny
+        surface can leave a thin gap of plate-coloured pixels between itself and the rest.
+        """
+        m = raw
+        if self._open is not None:
+            m = cv2.morphologyEx(m, cv2.MORPH_OPEN, self._open)
+        grouped = m if self._group is None else cv2.dilate(m, self._group)
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(grouped, connectivity=8)
+        if n <= 1:
+            return np.zeros_like(m)
+        best = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+        x, y, w, h = (int(v) for v in stats[best, :4])
+        # work inside the component's bounding box (plus room for the closing): much less to touch
+        pad = 0 if self._close is None else self._close.shape[0]
+        H, W = m.shape
+        x0, y0, x1, y1 = max(0, x - pad), max(0, y - pad), min(W, x + w + pad), min(H, y + h + pad)
+        roi = cv2.bitwise_and(
+            m[y0:y1, x0:x1], (labels[y0:y1, x0:x1] == best).astype(np.uint8) * 255
+        )
+        if cv2.countNonZero(roi) < self._min_area:
+            log.debug(
+                "largest part has %d pixels, under min_area_px: empty mask", cv2.countNonZero(roi)
+            )
+            return np.zeros_like(m)
+        if self._close is not None:
+            roi = cv2.morphologyEx(
+                roi, cv2.MORPH_CLOSE, self._close, borderType=cv2.BORDER_CONSTANT, borderValue=0
+            )
+        if self.config.fill_holes:
+            ff = np.zeros((roi.shape[0] + 4, roi.shape[1] + 4), np.uint8)
+            ff[2:-2, 2:-2] = roi
+            cv2.floodFill(ff, None, (0, 0), 255)
+            holes = cv2.bitwise_not(ff[2:-2, 2:-2])  # 255 = enclosed, not in the mask
+            # a see-through gap (depth says background) stays open
+            holes = cv2.bitwise_and(holes, cv2.bitwise_not(depth_bg[y0:y1, x0:x1]))
+            roi = cv2.bitwise_or(roi, holes)
+        out = np.zeros_like(m)
+        out[y0:y1, x0:x1] = roi
+        return out
+
+
+def object_mask(
+    color: np.ndarray,
+    depth: np.ndarray,
+    bg_color: np.ndarray,
+    bg_depth: np.ndarray,
+    K: np.ndarray,
+    depth_scale: float,
+    config: MaskConfig = MaskConfig(),
+    volume: PlateVolume | None = None,
+) -> np.ndarray:
+    """(H, W) bool object mask of one view; see the module docstring and `MaskMaker`.
+
+    color, bg_color: (H, W, 3) uint8 RGB; depth, bg_depth: (H, W) uint16 in `depth_scale` metres,
+    0 = none; K: (3, 3). Raises InvalidInputError on mismatched shapes or dtypes. For many views
+    of one background, build a `MaskMaker` once instead.
+    """
+    _check_frame("view", color, depth, None)
+    maker = MaskMaker(bg_color, bg_depth, K, depth_scale, config, volume)
+    return maker(color, depth)
