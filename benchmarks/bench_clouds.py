@@ -18,7 +18,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import open3d as o3d
 
 from enroll.calib import CalibConfig, calibrate
 from enroll.capture.capture import CaptureConfig, capture_object
@@ -26,17 +25,7 @@ from enroll.clouds import sequence_cloud
 from enroll.dataset import ObjectDir, SequenceDir
 from enroll.devices.mock import DEMO_OBJECTS, MockRigConfig, demo_mesh, make_mock_rig
 from enroll.geometry import T_cam_plate, inv_T
-
-
-def distances(name: str, points: np.ndarray, T_frame_mesh: np.ndarray) -> np.ndarray:
-    mesh = demo_mesh(name)
-    tm = o3d.t.geometry.TriangleMesh(
-        o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
-        o3d.core.Tensor(np.asarray(mesh.faces, np.int32)),
-    ).transform(T_frame_mesh)
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(tm)
-    return scene.compute_distance(o3d.core.Tensor(points.astype(np.float32))).numpy()
+from enroll.scoring import surface_distances
 
 
 def mesh_in_plate(seq: SequenceDir, T_cam_table: np.ndarray, angle_key: str) -> np.ndarray:
@@ -93,7 +82,7 @@ def main() -> None:
                 cloud = sequence_cloud(seq, T)
                 dt = time.perf_counter() - t0
                 p = np.asarray(cloud.points)
-                d = distances(name, p, mesh_in_plate(seq, T, key)) * 1000.0
+                d = surface_distances(p, demo_mesh(name), mesh_in_plate(seq, T, key)) * 1000.0
                 print(
                     f"{name:<14} {label:<5} {np.median(d):9.2f} {np.percentile(d, 90):7.2f} "
                     f"{len(p):7d} {dt:7.2f} {floor:7.2f} {dt / floor:5.2f}"

@@ -27,11 +27,7 @@ from enroll.capture.masks import MaskConfig, MaskMaker, PlateVolume
 from enroll.dataset import write_png
 from enroll.devices.base import Intrinsics
 from enroll.devices.mock import SR300_COLOR_640x480
-
-
-def iou(a: np.ndarray, b: np.ndarray) -> float:
-    u = np.logical_or(a, b).sum()
-    return float(np.logical_and(a, b).sum() / u) if u else 1.0
+from enroll.scoring import mask_iou
 
 
 def intrinsics(width: int, height: int) -> Intrinsics:
@@ -86,10 +82,10 @@ def quality(
                     rig.turntable.rotate_to(2 * np.pi * k / views)
                     f = rig.camera.read()
                     gt = rig.camera.ground_truth().mask
-                    res["free"].append(iou(free(f.color, f.depth), gt))
-                    res["vol"].append(iou(withvol(f.color, f.depth), gt))
+                    res["free"].append(mask_iou(free(f.color, f.depth), gt))
+                    res["vol"].append(mask_iou(withvol(f.color, f.depth), gt))
                     fg = mog.apply(f.color[..., ::-1].copy(), learningRate=0)
-                    res["mog"].append(iou(fg == 255, gt))
+                    res["mog"].append(mask_iou(fg == 255, gt))
             finally:
                 rig.close()
         for key in totals:
@@ -185,8 +181,8 @@ def speed(object_name: str, n_frames: int, repeats: int) -> None:
         ms_write_parts = {w: _best_ms(lambda w=w: write_all(w), repeats) / n for w in "cdm"}
         ms_proc = _best_ms(process_all, repeats) / n
         ms_copy = _best_ms(copy_all, repeats) / n
-    iou_half = np.mean([iou(m, t) for m, t in zip(masks, truths)])
-    iou_full = np.mean([iou(m, t) for m, t in zip(masks_full, truths)])
+    iou_half = np.mean([mask_iou(m, t) for m, t in zip(masks, truths)])
+    iou_full = np.mean([mask_iou(m, t) for m, t in zip(masks_full, truths)])
 
     print(
         f"\nspeed: {width}x{height} {object_name}, one core, {n} views x {repeats} repeats "

@@ -13,6 +13,7 @@ from enroll.dataset import ObjectDir, read_json
 from enroll.devices.mock import MockRigConfig, make_mock_rig
 from enroll.errors import DeviceDisconnectedError, DeviceTimeoutError, StorageError
 from enroll.geometry import inv_T, rot_z, rotation_angle
+from enroll.scoring import mask_iou
 from rigs import SMALL
 
 
@@ -24,10 +25,6 @@ def _rig(**kw):  # type: ignore[no-untyped-def]
 
 def _config(root: Path, **kw) -> CaptureConfig:  # type: ignore[no-untyped-def]
     return CaptureConfig(**{"object": "epsom_salts", "root": root, "sequences": 2, "views": 4, **kw})
-
-
-def _iou(a: np.ndarray, b: np.ndarray) -> float:
-    return float((a & b).sum() / max((a | b).sum(), 1))
 
 
 def test_capture_writes_complete_sequences_with_truth(tmp_path: Path) -> None:
@@ -56,7 +53,7 @@ def test_capture_writes_complete_sequences_with_truth(tmp_path: Path) -> None:
             assert seq.load_color(v).shape == (240, 320, 3)
             assert seq.load_depth(v).dtype == np.uint16
             mask = seq.load_mask(v)
-            assert _iou(mask, seq.load_gt_mask(v.index)) > 0.85
+            assert mask_iou(mask, seq.load_gt_mask(v.index)) > 0.85
         # The object turns with the plate: its pose in the table frame differs between views
         # exactly by the true plate rotation.
         T0 = np.array(gt["views"][0]["T_cam_obj"])

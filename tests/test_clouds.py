@@ -30,6 +30,7 @@ from enroll.devices.base import Intrinsics
 from enroll.devices.mock import MockRigConfig, SR300_COLOR_640x480, demo_mesh, make_mock_rig
 from enroll.errors import EnrollError, StorageError
 from enroll.geometry import T_cam_plate, inv_T, make_T, rot_axis, transform_points
+from enroll.scoring import mesh_scene, surface_distances
 
 INTR = Intrinsics(160, 120, 140.0, 140.0, 79.5, 59.5)
 
@@ -195,25 +196,13 @@ def true_T_plate_obj(seq: SequenceDir) -> np.ndarray:
     return poses[0]
 
 
-def _mesh_scene(T_frame_mesh: np.ndarray) -> o3d.t.geometry.RaycastingScene:
-    mesh = demo_mesh(OBJECT)
-    tm = o3d.t.geometry.TriangleMesh(
-        o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
-        o3d.core.Tensor(np.asarray(mesh.faces, np.int32)),
-    ).transform(T_frame_mesh)
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(tm)
-    return scene
-
-
 def distances_to_mesh(points: np.ndarray, T_frame_mesh: np.ndarray) -> np.ndarray:
-    scene = _mesh_scene(T_frame_mesh)
-    return scene.compute_distance(o3d.core.Tensor(np.asarray(points, np.float32))).numpy()
+    return surface_distances(points, demo_mesh(OBJECT), T_frame_mesh)
 
 
 def mesh_normals_at(points: np.ndarray, T_frame_mesh: np.ndarray) -> np.ndarray:
     """(N, 3) outward normals of the true mesh's nearest triangles."""
-    scene = _mesh_scene(T_frame_mesh)
+    scene = mesh_scene(demo_mesh(OBJECT), T_frame_mesh)
     cp = scene.compute_closest_points(o3d.core.Tensor(np.asarray(points, np.float32)))
     return cp["primitive_normals"].numpy()
 

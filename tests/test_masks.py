@@ -19,6 +19,7 @@ from enroll.capture.masks import (
 from enroll.devices.base import Intrinsics
 from enroll.errors import InvalidInputError
 from enroll.geometry import make_T, rot_axis
+from enroll.scoring import mask_iou
 
 DEPTH_SCALE = 0.000125
 W, H = 320, 240
@@ -29,11 +30,6 @@ PLATE_R = 0.15
 _TILT = np.deg2rad(90 + 40)
 _R_cam_table = rot_axis(np.array([1.0, 0.0, 0.0]), _TILT)
 T_CAM_TABLE = make_T(_R_cam_table, np.array([0.0, 0.0, 0.55]))
-
-
-def iou(a: np.ndarray, b: np.ndarray) -> float:
-    u = np.logical_or(a, b).sum()
-    return float(np.logical_and(a, b).sum() / u) if u else 1.0
 
 
 @dataclass
@@ -146,7 +142,7 @@ def test_box_found_on_rotated_textured_plate(
     m = object_mask(c, d, bgc, bgd, INTR.K, DEPTH_SCALE, volume=volume)
     assert m.shape == (H, W) and m.dtype == bool
     assert truth.sum() > 2000
-    assert iou(m, truth) > 0.93
+    assert mask_iou(m, truth) > 0.93
 
 
 def test_shadow_is_not_object(rng: np.random.Generator) -> None:
@@ -155,7 +151,7 @@ def test_shadow_is_not_object(rng: np.random.Generator) -> None:
     c0, _, _ = render([Box()], rng=rng, shadow=False)
     assert np.abs(c.astype(int) - c0).sum(axis=2).max() > 100  # the shadow is really there
     m = object_mask(c, d, bgc, bgd, INTR.K, DEPTH_SCALE)
-    assert iou(m, truth) > 0.93
+    assert mask_iou(m, truth) > 0.93
     assert (m & ~truth).sum() < 0.03 * truth.sum()
 
 
@@ -169,7 +165,7 @@ def test_shadow_without_depth_is_not_object(rng: np.random.Generator) -> None:
     d[shadowed] = 0
     m = object_mask(c, d, bgc, bgd, INTR.K, DEPTH_SCALE)
     assert (m & shadowed).sum() < 0.05 * shadowed.sum()
-    assert iou(m, truth) > 0.9
+    assert mask_iou(m, truth) > 0.9
 
 
 def test_object_without_depth_found_by_colour(rng: np.random.Generator) -> None:
@@ -178,7 +174,7 @@ def test_object_without_depth_found_by_colour(rng: np.random.Generator) -> None:
     assert (d[truth] == 0).all()
     for volume in (None, VOLUME):
         m = object_mask(c, d, bgc, bgd, INTR.K, DEPTH_SCALE, volume=volume)
-        assert iou(m, truth) > 0.9
+        assert mask_iou(m, truth) > 0.9
 
 
 def test_depth_holes_on_edges_filled_by_colour(rng: np.random.Generator) -> None:
@@ -193,7 +189,7 @@ def test_depth_holes_on_edges_filled_by_colour(rng: np.random.Generator) -> None
     d = d.copy()
     d[edge] = 0
     m = object_mask(c, d, bgc, bgd, INTR.K, DEPTH_SCALE)
-    assert iou(m, truth) > 0.93
+    assert mask_iou(m, truth) > 0.93
 
 
 def test_blur_halo_is_trimmed(rng: np.random.Generator) -> None:
@@ -204,8 +200,8 @@ def test_blur_halo_is_trimmed(rng: np.random.Generator) -> None:
     trimmed = object_mask(c, d, bgc, bgd, INTR.K, DEPTH_SCALE)
     halo = object_mask(c, d, bgc, bgd, INTR.K, DEPTH_SCALE, MaskConfig(trim_halo=False))
     assert (trimmed & ~truth).sum() < 0.6 * (halo & ~truth).sum()
-    assert iou(trimmed, truth) > iou(halo, truth)
-    assert iou(trimmed, truth) > 0.9
+    assert mask_iou(trimmed, truth) > mask_iou(halo, truth)
+    assert mask_iou(trimmed, truth) > 0.9
 
 
 def test_shaded_grey_object_is_not_taken_for_shadow(rng: np.random.Generator) -> None:
@@ -216,8 +212,8 @@ def test_shaded_grey_object_is_not_taken_for_shadow(rng: np.random.Generator) ->
     c, d, truth = render([grey], rng=rng, shadow=True, hole_on=0, stripes=False)
     learnt = object_mask(c, d, bgc, bgd, INTR.K, DEPTH_SCALE)
     fixed = object_mask(c, d, bgc, bgd, INTR.K, DEPTH_SCALE, MaskConfig(learn_shadow_band=False))
-    assert iou(learnt, truth) > 0.85
-    assert iou(fixed, truth) < 0.6
+    assert mask_iou(learnt, truth) > 0.85
+    assert mask_iou(fixed, truth) < 0.6
 
 
 def test_noise_and_exposure_change_are_not_object(rng: np.random.Generator) -> None:
@@ -238,7 +234,7 @@ def test_exposure_change_with_object(rng: np.random.Generator) -> None:
     bgc, bgd = background(rng)
     c, d, truth = render([Box()], rng=rng, gain=0.85, hole_on=0)
     m = object_mask(c, d, bgc, bgd, INTR.K, DEPTH_SCALE)
-    assert iou(m, truth) > 0.9
+    assert mask_iou(m, truth) > 0.9
 
 
 def test_flat_object_found_by_weak_depth_and_colour(rng: np.random.Generator) -> None:
@@ -247,9 +243,9 @@ def test_flat_object_found_by_weak_depth_and_colour(rng: np.random.Generator) ->
     c, d, truth = render([Box(hx=0.05, hy=0.05, height=0.005)], rng=rng)
     assert (d[truth] > 0).all()
     m = object_mask(c, d, bgc, bgd, INTR.K, DEPTH_SCALE)
-    assert iou(m, truth) > 0.85
+    assert mask_iou(m, truth) > 0.85
     strong_only = MaskConfig(weak_margin_m=0.003, weak_k_sigma=3.0)
-    assert iou(object_mask(c, d, bgc, bgd, INTR.K, DEPTH_SCALE, strong_only), truth) < 0.8
+    assert mask_iou(object_mask(c, d, bgc, bgd, INTR.K, DEPTH_SCALE, strong_only), truth) < 0.8
 
 
 def test_volume_removes_things_outside_the_plate(rng: np.random.Generator) -> None:
@@ -261,12 +257,12 @@ def test_volume_removes_things_outside_the_plate(rng: np.random.Generator) -> No
     c, d, truth = render([inside, outside], rng=rng)
     m_free = object_mask(c, d, bgc, bgd, INTR.K, DEPTH_SCALE)
     m_vol = object_mask(c, d, bgc, bgd, INTR.K, DEPTH_SCALE, volume=VOLUME)
-    assert iou(m_free, truth) < 0.2  # without the volume the outside box is taken
-    assert iou(m_vol, truth) > 0.9
+    assert mask_iou(m_free, truth) < 0.2  # without the volume the outside box is taken
+    assert mask_iou(m_vol, truth) > 0.9
     # the same when the outside box has no depth (the colour test is restricted too)
     c, d, truth = render([inside, outside], rng=rng, hole_on=1)
-    assert iou(object_mask(c, d, bgc, bgd, INTR.K, DEPTH_SCALE), truth) < 0.2
-    assert iou(object_mask(c, d, bgc, bgd, INTR.K, DEPTH_SCALE, volume=VOLUME), truth) > 0.9
+    assert mask_iou(object_mask(c, d, bgc, bgd, INTR.K, DEPTH_SCALE), truth) < 0.2
+    assert mask_iou(object_mask(c, d, bgc, bgd, INTR.K, DEPTH_SCALE, volume=VOLUME), truth) > 0.9
 
 
 def test_volume_height_limit(rng: np.random.Generator) -> None:
@@ -323,7 +319,7 @@ def test_mask_maker_matches_object_mask_and_reuses(rng: np.random.Generator) -> 
         c, d, truth = render([Box()], rng=rng, plate_angle=angle)
         m = maker(c, d)
         assert np.array_equal(m, object_mask(c, d, bgc, bgd, INTR.K, DEPTH_SCALE, volume=VOLUME))
-        assert iou(m, truth) > 0.93
+        assert mask_iou(m, truth) > 0.93
 
 
 def test_downsampled_work_resolution(rng: np.random.Generator) -> None:
@@ -335,7 +331,7 @@ def test_downsampled_work_resolution(rng: np.random.Generator) -> None:
     assert maker.step == 2
     m = maker(c, d)
     assert m.shape == (H, W)
-    assert iou(m, truth) > 0.9
+    assert mask_iou(m, truth) > 0.9
 
 
 @settings(max_examples=60, deadline=None)
@@ -456,7 +452,7 @@ def test_mock_rig_iou() -> None:
                 assert truth.sum() > 500
                 for maker in makers:
                     key = (name, maker.volume is not None)
-                    ious.setdefault(key, []).append(iou(maker(f.color, f.depth), truth))
+                    ious.setdefault(key, []).append(mask_iou(maker(f.color, f.depth), truth))
         finally:
             rig.close()
     assert min(min(v) for v in ious.values()) >= 0.9, ious
