@@ -30,8 +30,8 @@ out = Console(soft_wrap=True)
 _Flag = tyro.conf.FlagCreatePairsOff
 
 
-def _asker(yes: bool):
-    """How a real rig's stage asks the person at the turntable."""
+def _asker(yes: bool, bar: Progress | None = None):
+    """How a real rig's stage asks the person at the turntable (pausing the progress display)."""
 
     def ask(message: str) -> None:
         if yes:
@@ -39,7 +39,13 @@ def _asker(yes: bool):
             return
         if not sys.stdin.isatty():
             raise EnrollError(f"{message} — but there is no terminal to answer; pass --yes for scripts")
-        err.input(f"[bold]{message}[/bold] Press Enter when ready. ")
+        if bar is not None:
+            bar.stop()
+        try:
+            err.input(f"[bold]{message}[/bold] Press Enter when ready. ")
+        finally:
+            if bar is not None:
+                bar.start()
 
     return ask
 
@@ -86,8 +92,6 @@ class Capture:
         from enroll.capture.capture import CaptureConfig, SequenceResult
         from enroll.capture.session import run_capture
 
-        if self.sequences < 1 or self.views < 1:
-            raise EnrollError("--sequences and --views must be at least 1")
         config = CaptureConfig(
             object=self.object,
             root=self.root,
@@ -111,7 +115,7 @@ class Capture:
                 def sequence_done(self, result: SequenceResult) -> None:
                     pass
 
-            result = run_capture(self.rig, config, _asker(self.yes), Shown())
+            result = run_capture(self.rig, config, _asker(self.yes, bar), Shown())
         for s in result.captured:
             out.print(f"[green]✓[/green] {s.path}  {s.views} views  {s.seconds:.1f} s")
         if not result.captured:
@@ -153,14 +157,14 @@ class Calibrate:
         with _progress() as bar:
             task = bar.add_task("calibrating", total=None)
             run = run_calibration(
-                self.rig, self.root, _asker(self.yes), config,
+                self.rig, self.root, _asker(self.yes, bar), config,
                 lambda done, total: bar.update(task, completed=done, total=total),
             )
         c = run.calibration
         out.print(f"[green]✓[/green] {run.path}")
         out.print(
             f"  {c.n_views_used} views used, {c.n_views_skipped} skipped; reprojection RMS "
-            f"{c.reprojection_rms_px:.2f} px; axis wobble {c.axis_residuals.rot_max_deg:.3f} deg max; "
+            f"{c.reprojection_rms_px:.2f} px; per-view rotation residual {c.axis_residuals.rot_max_deg:.2f} deg max; "
             f"encoder offset {np.rad2deg(c.encoder.offset_rad):.3f} deg, scale {c.encoder.scale:.5f}",
             soft_wrap=True,
         )

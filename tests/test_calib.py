@@ -462,9 +462,14 @@ def test_depth_check_measures_a_depth_bias(bias_m: float, warned: bool) -> None:
     assert RigCalibration.from_json(calib.to_json()) == calib
 
 
+def test_too_few_stops_are_refused_before_turning() -> None:
+    with pytest.raises(CalibrationError, match="--angles 12 or more"):
+        CalibConfig(n_angles=8)
+
+
 @pytest.mark.parametrize("n, back", [(12, 3), (16, 4), (3, 0), (5, 4)])
 def test_schedule_directions_match_the_motion(n: int, back: int) -> None:
-    stops = schedule(CalibConfig(n_angles=n, n_return=back))
+    stops = schedule(CalibConfig(n_angles=n, n_return=back, min_views=min(n, 12)))
     assert sum(d > 0 for _, d in stops) == n
     prev = 0.0  # home
     for angle, direction in stops:

@@ -76,6 +76,12 @@ class CalibConfig:
             raise CalibrationError("n_return must be between 0 and n_angles - 1")
         if self.min_views < 3:
             raise CalibrationError("min_views must be at least 3")
+        if self.n_angles < self.min_views:
+            # Caught here, not after the turn, as "board found in only n views".
+            raise CalibrationError(
+                f"{self.n_angles} plate stops are fewer than the {self.min_views} views the fit "
+                "needs: use --angles 12 or more"
+            )
         if self.board_thickness_m < 0:
             raise CalibrationError("board_thickness_m cannot be negative")
 

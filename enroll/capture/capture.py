@@ -29,7 +29,7 @@ from enroll.dataset import (
     write_png,
 )
 from enroll.devices.base import GroundTruthCamera, RGBDFrame, Rig
-from enroll.errors import DeviceError, StorageError
+from enroll.errors import DeviceError, InvalidInputError, StorageError
 
 log = logging.getLogger(__name__)
 
@@ -51,6 +51,14 @@ class CaptureConfig:
     T_cam_table: tuple[tuple[float, ...], ...] | None = None
     mask: MaskConfig = field(default_factory=MaskConfig)
     notes: str = ""
+
+    def __post_init__(self) -> None:
+        if self.sequences < 1 or self.views < 1:
+            raise InvalidInputError("--sequences and --views must be at least 1")
+        if self.resume and self.overwrite:
+            raise InvalidInputError("--resume and --overwrite exclude each other")
+        if not self.turn_timeout_s > 0:
+            raise InvalidInputError("--turn-timeout must be positive")
 
 
 @dataclass(frozen=True)
