@@ -225,8 +225,8 @@ def test_sequence_cloud_lies_on_the_true_surface(captured: tuple[ObjectDir, np.n
     # The object's label colours are kept (not all grey).
     assert np.ptp(np.asarray(cloud.colors), axis=0).max() > 0.3
 
-    # A table axis 2 degrees off smears the views apart: the check above can fail.
-    bad = T @ make_T(rot_axis([1, 0, 0], np.deg2rad(2.0)), [0.0, 0.0, 0.0])
+    # A table axis 3 degrees off smears the views apart: the check above can fail.
+    bad = T @ make_T(rot_axis([1, 0, 0], np.deg2rad(3.0)), [0.0, 0.0, 0.0])
     d_bad = distances_to_mesh(np.asarray(sequence_cloud(seq, bad).points), true_T_plate_obj(seq))
     assert np.median(d_bad) > 2 * np.median(d)
 

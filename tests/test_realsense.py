@@ -63,7 +63,11 @@ def _mock_scene() -> tuple[np.ndarray, np.ndarray] | None:
         from enroll.devices.mock import MockRigConfig, make_mock_rig
     except ImportError:
         return None
-    rig = make_mock_rig(MockRigConfig(intrinsics=K, seed=0, noise=False))
+    # A fixed framing: align's splatting drops whole pixel rows where its rounding falls badly
+    # (~5 % here), so the bounds below belong to this scene, not to the mock's current defaults.
+    rig = make_mock_rig(
+        MockRigConfig(intrinsics=K, seed=0, noise=False, camera_target_height_m=0.0)
+    )
     rig.connect()
     try:
         rig.stage.place_object(0)  # an object on the plate: depth edges for align to get right

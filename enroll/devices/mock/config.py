@@ -18,7 +18,9 @@ class MockRigConfig:
     object: demo object name (see DEMO_OBJECTS); ignored when `model` is given.
     model: a textured mesh file (OBJ/PLY/GLB, metres) to put on the plate instead.
     noise: False gives an ideal sensor (exact depth wherever a surface is hit, clean colour).
-    camera_distance_m / camera_elevation_deg: camera centre to plate centre, looking down at it.
+    camera_distance_m / camera_elevation_deg / camera_target_height_m: the camera looks down at
+    the point of the axis camera_target_height_m above the plate, from this far and this steep;
+    aimed above the plate, as one sets up a real rig, so a 26 cm roll standing upright fits.
     encoder_noise_rad: std of the encoder's error on top of its 4096-tick quantisation.
     settle_noise_rad: std of where the plate really stops relative to the goal.
     disconnect_after_frames: the camera raises DeviceDisconnectedError after this many reads.
@@ -37,6 +39,7 @@ class MockRigConfig:
     noise: bool = True
     camera_distance_m: float = 0.55
     camera_elevation_deg: float = 35.0
+    camera_target_height_m: float = 0.08
     encoder_noise_rad: float = 0.0003
     settle_noise_rad: float = 0.0005
     encoder_ticks_per_rev: int = 4096

@@ -29,11 +29,13 @@ from enroll.geometry import inv_T, make_T, rot_z
 logger = logging.getLogger(__name__)
 
 
-def camera_pose(distance_m: float, elevation_deg: float) -> np.ndarray:
-    """(4, 4) T_cam_table: the camera on the table's -y side, looking down at the plate centre."""
+def camera_pose(distance_m: float, elevation_deg: float, target_height_m: float = 0.0) -> np.ndarray:
+    """(4, 4) T_cam_table: the camera on the table's -y side, `distance_m` from the point of the
+    axis `target_height_m` above the plate, looking down at it from `elevation_deg`."""
     e = np.radians(elevation_deg)
-    c = distance_m * np.array([0.0, -np.cos(e), np.sin(e)])  # camera centre, table frame
-    z = -c / np.linalg.norm(c)  # optical axis
+    target = np.array([0.0, 0.0, target_height_m])
+    c = target + distance_m * np.array([0.0, -np.cos(e), np.sin(e)])  # camera centre, table frame
+    z = (target - c) / np.linalg.norm(target - c)  # optical axis
     x = np.cross(z, [0.0, 0.0, 1.0])
     x /= np.linalg.norm(x)
     y = np.cross(z, x)  # image down
@@ -58,7 +60,9 @@ class MockWorld:
         else:
             self.mesh = demo_mesh(config.object)
             self.object_name = config.object
-        self.T_cam_table = camera_pose(config.camera_distance_m, config.camera_elevation_deg)
+        self.T_cam_table = camera_pose(
+            config.camera_distance_m, config.camera_elevation_deg, config.camera_target_height_m
+        )
         self.sensor = SensorModel(depth_scale=config.depth_scale, noise=config.noise)
         self.renderer = Renderer(
             config.intrinsics,
