@@ -16,19 +16,21 @@ from enroll.capture.capture import (
     capture_object,
     plan_sequences,
 )
-from enroll.dataset import ObjectDir, validate_object_name
+from enroll.dataset import ObjectDir
 from enroll.devices.base import Camera, Intrinsics
 from enroll.devices.select import RigOptions, make_rig
 
 log = logging.getLogger(__name__)
 
 
-def _rig_calibration(root: Path, opts: RigOptions, camera: Camera, intrinsics: Intrinsics) -> np.ndarray | None:
+def _rig_calibration(
+    root: Path, opts: RigOptions, camera: Camera, intrinsics: Intrinsics
+) -> np.ndarray | None:
     """T_cam_table from <root>/rig.json, checked against this camera; None on an uncalibrated mock."""
     from enroll.calib import load_rig, rig_path  # calibration pulls in cv2.aruco; only needed here
 
     if not rig_path(root).exists() and opts.backend == "mock":
-        log.warning("no rig.json: capturing without T_cam_table (run `enroll calibrate --backend mock`)")
+        log.warning("no rig.json: capturing without T_cam_table (`enroll calibrate --backend mock`)")
         return None
     return load_rig(root, camera.describe(), intrinsics).T_cam_table_array
 
@@ -41,19 +43,18 @@ def run_capture(
 ) -> CaptureResult:
     """Capture `config.object` on the rig `opts` describes; build each new sequence's cloud when
     the rig is calibrated. Raises EnrollError subclasses for everything a user can fix."""
-    validate_object_name(config.object)
-    if not config.resume and not config.overwrite:
-        # Refuse before touching hardware, not after the user has placed the object.
-        plan_sequences(ObjectDir(config.root, config.object), config)
+    obj = ObjectDir(config.root, config.object)  # refuses unsafe names
+    plan_sequences(obj, config)  # refuse before touching hardware, not after the object is placed
     rig = make_rig(opts, ask, config.object)
     with rig:
         probe = rig.camera.read()
         T = _rig_calibration(config.root, opts, rig.camera, probe.intrinsics)
-        cfg = replace(config, T_cam_table=None if T is None else tuple(map(tuple, np.asarray(T).tolist())))
+        T_rows = None if T is None else tuple(map(tuple, T.tolist()))
+        cfg = replace(config, T_cam_table=T_rows)
         result = capture_object(rig, cfg, progress)
     if T is not None:
         from enroll.clouds import write_sequence_cloud
 
         for seq in result.captured:
-            write_sequence_cloud(ObjectDir(config.root, config.object).sequence(seq.index))
+            write_sequence_cloud(obj.sequence(seq.index))
     return result
