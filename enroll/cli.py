@@ -7,7 +7,7 @@ import logging
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Literal, Union
+from typing import Annotated, Union
 
 import numpy as np
 import tyro
@@ -38,7 +38,9 @@ def _asker(yes: bool, bar: Progress | None = None):
             err.print(f"[dim]{message} (--yes: not waiting)[/dim]")
             return
         if not sys.stdin.isatty():
-            raise EnrollError(f"{message} — but there is no terminal to answer; pass --yes for scripts")
+            raise EnrollError(
+                f"{message} — but there is no terminal to answer; pass --yes for scripts"
+            )
         if bar is not None:
             bar.stop()
         try:
@@ -119,7 +121,9 @@ class Capture:
         for s in result.captured:
             out.print(f"[green]✓[/green] {s.path}  {s.views} views  {s.seconds:.1f} s")
         if not result.captured:
-            out.print(f"nothing to do: all {self.sequences} sequences of {self.object} are complete")
+            out.print(
+                f"nothing to do: all {self.sequences} sequences of {self.object} are complete"
+            )
 
 
 @dataclass(frozen=True)
@@ -157,7 +161,10 @@ class Calibrate:
         with _progress() as bar:
             task = bar.add_task("calibrating", total=None)
             run = run_calibration(
-                self.rig, self.root, _asker(self.yes, bar), config,
+                self.rig,
+                self.root,
+                _asker(self.yes, bar),
+                config,
                 lambda done, total: bar.update(task, completed=done, total=total),
             )
         c = run.calibration
@@ -217,11 +224,17 @@ class Info:
         s = summarize(self.root)
         out.print(
             f"root {s.root}: rig "
-            + ("[green]calibrated[/green]" if s.rig_calibrated else "[yellow]not calibrated[/yellow]"),
+            + (
+                "[green]calibrated[/green]"
+                if s.rig_calibrated
+                else "[yellow]not calibrated[/yellow]"
+            ),
             soft_wrap=True,
         )
         if not s.objects:
-            out.print("no objects enrolled yet: enroll capture --object NAME (--backend mock to try)")
+            out.print(
+                "no objects enrolled yet: enroll capture --object NAME (--backend mock to try)"
+            )
             return
         t = Table("object", "class", "sequences", "views", "calibrated", "clouds", "aligned")
         t.columns[0].no_wrap = True
@@ -265,7 +278,9 @@ def main(argv: list[str] | None = None) -> int:
         err.print(f"[red]error:[/red] {e}", soft_wrap=True)
         return 1
     except KeyboardInterrupt:
-        err.print("[yellow]interrupted[/yellow]: nothing half-written is marked complete; --resume carries on")
+        err.print(
+            "[yellow]interrupted[/yellow]: nothing half-written is marked complete; --resume carries on"
+        )
         return 130
     return 0
 

@@ -9,6 +9,7 @@ from enroll.calib.rigfile import rig_path
 from enroll.dataset import ObjectDir, list_objects
 from enroll.errors import StorageError
 
+
 @dataclass(frozen=True)
 class ObjectSummary:
     name: str

@@ -165,9 +165,7 @@ def frame_index(color: np.ndarray) -> int:
     return int(color[0, 0, 0]) + 256 * int(color[0, 0, 1])
 
 
-def record(
-    path: str, cam: SoftwareCamera, frames: "list[tuple[np.ndarray, np.ndarray]]"
-) -> None:
+def record(path: str, cam: SoftwareCamera, frames: "list[tuple[np.ndarray, np.ndarray]]") -> None:
     """Record `frames` (depth, colour) of `cam` into the librealsense file `path` (.db3: the
     format pyrealsense2 2.59 writes), through a pipeline with `enable_record_to_file`."""
     pipe = rs.pipeline(rs.context())

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from rigs import SMALL
 
 from enroll.capture.capture import CaptureConfig, capture_object, view_angles
 from enroll.dataset import ObjectDir, read_json
@@ -14,7 +15,6 @@ from enroll.devices.mock import MockRigConfig, make_mock_rig
 from enroll.errors import DeviceDisconnectedError, DeviceTimeoutError, StorageError
 from enroll.geometry import inv_T, rot_z, rotation_angle
 from enroll.scoring import mask_iou
-from rigs import SMALL
 
 
 def _rig(**kw):  # type: ignore[no-untyped-def]
@@ -24,7 +24,9 @@ def _rig(**kw):  # type: ignore[no-untyped-def]
 
 
 def _config(root: Path, **kw) -> CaptureConfig:  # type: ignore[no-untyped-def]
-    return CaptureConfig(**{"object": "epsom_salts", "root": root, "sequences": 2, "views": 4, **kw})
+    return CaptureConfig(
+        **{"object": "epsom_salts", "root": root, "sequences": 2, "views": 4, **kw}
+    )
 
 
 def test_capture_writes_complete_sequences_with_truth(tmp_path: Path) -> None:
@@ -88,7 +90,10 @@ def test_interrupted_capture_leaves_nothing_complete_and_resume_finishes(tmp_pat
     assert not obj.partial(1).path.exists()
     # resuming a finished object does nothing; overwriting redoes everything
     assert capture_object(rig, _config(tmp_path, resume=True)).captured == ()
-    assert [r.index for r in capture_object(rig, _config(tmp_path, overwrite=True)).captured] == [0, 1]
+    assert [r.index for r in capture_object(rig, _config(tmp_path, overwrite=True)).captured] == [
+        0,
+        1,
+    ]
 
 
 def test_stalled_plate_reports_the_angle_and_writes_nothing_complete(tmp_path: Path) -> None:
@@ -122,7 +127,9 @@ def test_full_disk_mid_sequence_leaves_no_complete_sequence(
 def test_sequence_json_copies_calibration(tmp_path: Path) -> None:
     T = np.eye(4)
     T[:3, 3] = [0.01, 0.02, 0.5]
-    cfg = replace(_config(tmp_path, sequences=1, views=2), T_cam_table=tuple(map(tuple, T.tolist())))
+    cfg = replace(
+        _config(tmp_path, sequences=1, views=2), T_cam_table=tuple(map(tuple, T.tolist()))
+    )
     capture_object(_rig(), cfg)
     rec = read_json(ObjectDir(tmp_path, "epsom_salts").sequence(0).path / "sequence.json")
     np.testing.assert_allclose(rec["T_cam_table"], T)

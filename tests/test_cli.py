@@ -22,26 +22,43 @@ def _run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]
 def test_unsafe_object_names_are_refused_in_one_line(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], name: str
 ) -> None:
-    code, out, err = _run(capsys, "capture", "--object", name, "--root", str(tmp_path), *SMALL, "--yes")
+    code, out, err = _run(
+        capsys, "capture", "--object", name, "--root", str(tmp_path), *SMALL, "--yes"
+    )
     assert code == 1
     assert "invalid object name" in err and "Traceback" not in err + out
     assert list(tmp_path.iterdir()) == []
 
 
 def test_no_real_rig_suggests_the_mock(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    code, _, err = _run(capsys, "capture", "--object", "epsom_salts", "--root", str(tmp_path), "--yes")
+    code, _, err = _run(
+        capsys, "capture", "--object", "epsom_salts", "--root", str(tmp_path), "--yes"
+    )
     assert code == 1
     assert "--backend mock" in err and "Traceback" not in err
 
 
-def test_unknown_demo_object_names_the_demos(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_unknown_demo_object_names_the_demos(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     code, _, err = _run(capsys, "capture", "--object", "teapot", "--root", str(tmp_path), *SMALL)
     assert code == 1
     assert "epsom_salts" in err and "--model" in err and "Traceback" not in err
 
 
 def test_mock_capture_then_info(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    args = ["capture", "--object", "hand_weight", "--root", str(tmp_path), *SMALL, "--sequences", "1", "--views", "3"]
+    args = [
+        "capture",
+        "--object",
+        "hand_weight",
+        "--root",
+        str(tmp_path),
+        *SMALL,
+        "--sequences",
+        "1",
+        "--views",
+        "3",
+    ]
     code, out, err = _run(capsys, *args)
     assert code == 0, err
     assert "seq_000" in out
@@ -55,7 +72,9 @@ def test_mock_capture_then_info(tmp_path: Path, capsys: pytest.CaptureFixture[st
     assert "hand_weight" in out and "not calibrated" in out
 
 
-def test_clouds_of_an_unknown_object_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_clouds_of_an_unknown_object_is_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     code, _, err = _run(capsys, "clouds", "--object", "nothing", "--root", str(tmp_path))
     assert code == 1 and "no complete sequence" in err and "Traceback" not in err
 
@@ -73,7 +92,9 @@ def test_help_explains_every_command(capsys: pytest.CaptureFixture[str]) -> None
         assert "--root" in capsys.readouterr().out
 
 
-def test_board_image_is_written_for_printing(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_board_image_is_written_for_printing(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     from enroll.dataset import read_png
 
     code, out, _ = _run(capsys, "calibrate", "--board-image", str(tmp_path / "board.png"))
@@ -83,7 +104,9 @@ def test_board_image_is_written_for_printing(tmp_path: Path, capsys: pytest.Capt
     assert not (tmp_path / "rig.json").exists()
 
 
-def test_mock_calibration_then_capture_uses_it(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_mock_calibration_then_capture_uses_it(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     import numpy as np
 
     rig = ["--backend", "mock"]  # 640x480: the board needs the pixels
@@ -92,8 +115,17 @@ def test_mock_calibration_then_capture_uses_it(tmp_path: Path, capsys: pytest.Ca
     assert (tmp_path / "rig.json").exists() and "reprojection RMS" in out
 
     code, _, err = _run(
-        capsys, "capture", "--object", "epsom_salts", "--root", str(tmp_path), *rig,
-        "--sequences", "1", "--views", "3",
+        capsys,
+        "capture",
+        "--object",
+        "epsom_salts",
+        "--root",
+        str(tmp_path),
+        *rig,
+        "--sequences",
+        "1",
+        "--views",
+        "3",
     )
     assert code == 0, err
     seq = ObjectDir(tmp_path, "epsom_salts").sequence(0)
@@ -108,7 +140,21 @@ def test_mock_calibration_then_capture_uses_it(tmp_path: Path, capsys: pytest.Ca
 
     # another camera (a different simulated lens) must not use this calibration
     code, _, err = _run(
-        capsys, "capture", "--object", "hand_weight", "--root", str(tmp_path),
-        "--backend", "mock", "--width", "160", "--height", "120", "--sequences", "1", "--views", "2",
+        capsys,
+        "capture",
+        "--object",
+        "hand_weight",
+        "--root",
+        str(tmp_path),
+        "--backend",
+        "mock",
+        "--width",
+        "160",
+        "--height",
+        "120",
+        "--sequences",
+        "1",
+        "--views",
+        "2",
     )
     assert code == 1 and "another camera" in err

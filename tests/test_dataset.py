@@ -52,11 +52,15 @@ def test_accepted_names_stay_inside_the_root(name: str) -> None:
 def _record() -> SequenceRecord:
     intr = Intrinsics(64, 48, 60.0, 61.0, 31.5, 23.5)
     views = tuple(
-        ViewRecord(i, 0.3 * i, 10.0 + i, f"color/{i:03d}.png", f"depth/{i:03d}.png", f"mask/{i:03d}.png")
+        ViewRecord(
+            i, 0.3 * i, 10.0 + i, f"color/{i:03d}.png", f"depth/{i:03d}.png", f"mask/{i:03d}.png"
+        )
         for i in range(3)
     )
     T = tuple(map(tuple, np.eye(4).tolist()))
-    return SequenceRecord(True, CameraRecord.from_intrinsics(intr, 0.000125), T, {"camera": {"backend": "x"}}, views)
+    return SequenceRecord(
+        True, CameraRecord.from_intrinsics(intr, 0.000125), T, {"camera": {"backend": "x"}}, views
+    )
 
 
 def test_sequence_record_round_trips_through_json(tmp_path: Path) -> None:
@@ -107,7 +111,11 @@ def test_full_disk_is_a_storage_error(tmp_path: Path, monkeypatch: pytest.Monkey
     monkeypatch.setattr("builtins.open", full_open)
     with pytest.raises(StorageError, match="No space left"):
         write_png(tmp_path / "x.png", np.zeros((4, 4), np.uint8))
-    monkeypatch.setattr(Path, "write_text", lambda *a, **k: (_ for _ in ()).throw(OSError(errno.ENOSPC, "No space left on device")))
+    monkeypatch.setattr(
+        Path,
+        "write_text",
+        lambda *a, **k: (_ for _ in ()).throw(OSError(errno.ENOSPC, "No space left on device")),
+    )
     with pytest.raises(StorageError, match="No space left"):
         dataset.write_json(tmp_path / "x.json", {"a": 1})
     assert not (tmp_path / "x.json").exists()

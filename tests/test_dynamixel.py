@@ -18,6 +18,8 @@ from hypothesis import strategies as st
 
 pytest.importorskip("dynamixel_sdk")
 
+from servo_sim import SimulatedServo, build_packet, crc16, stuff, unstuff  # noqa: E402
+
 from enroll.devices.base import Turntable  # noqa: E402
 from enroll.devices.dynamixel import (  # noqa: E402
     DynamixelConfig,
@@ -33,8 +35,6 @@ from enroll.errors import (  # noqa: E402
     InvalidInputError,
     MissingExtraError,
 )
-
-from servo_sim import SimulatedServo, build_packet, crc16, stuff, unstuff  # noqa: E402
 
 # 1023 units = 234 rev/min ≈ 16000 ticks/s: an 18° view step takes ~13 ms.
 FAST = dict(profile_velocity=1023, poll_interval_s=0.002, stall_timeout_s=0.2)

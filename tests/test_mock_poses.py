@@ -44,4 +44,3 @@ def test_dumbbell_lies_or_stands_and_wraps_to_another_roll() -> None:
     # the third sequence lies down again, rolled about the axis: a different up direction
     a, c = pose_for_sequence(poses, 0), pose_for_sequence(poses, 2)
     assert float(_up(a) @ _up(c)) < np.cos(np.radians(15))
-

@@ -20,7 +20,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from enroll.devices.base import Camera, Intrinsics
+from enroll.devices.base import Camera
 from enroll.devices.realsense import RealSenseCamera, RealSenseConfig, find_cameras
 from enroll.devices.realsense.processing import StreamMode, choose_mode, median_depth, to_rgb
 from enroll.errors import (

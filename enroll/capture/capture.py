@@ -33,6 +33,7 @@ from enroll.errors import DeviceError, InvalidInputError, StorageError
 
 log = logging.getLogger(__name__)
 
+
 @dataclass(frozen=True)
 class CaptureConfig:
     """What to capture and where.
@@ -172,7 +173,9 @@ def capture_object(
     rig.turntable.home()
     rig.stage.clear()
     background = rig.camera.read()
-    log.info("background frame taken (%dx%d)", background.intrinsics.width, background.intrinsics.height)
+    log.info(
+        "background frame taken (%dx%d)", background.intrinsics.width, background.intrinsics.height
+    )
 
     volume = None
     if config.T_cam_table is not None:
@@ -191,7 +194,9 @@ def capture_object(
     try:
         for index in todo:
             results.append(
-                _capture_sequence(rig, config, obj, index, background, masker, backend, writer, progress)
+                _capture_sequence(
+                    rig, config, obj, index, background, masker, backend, writer, progress
+                )
             )
     finally:
         writer.close()
@@ -234,7 +239,14 @@ def _capture_sequence(
         writer.png(seq.path / "depth" / name, frame.depth)
         writer.png(seq.path / "mask" / name, mask.astype(np.uint8) * 255)
         views.append(
-            ViewRecord(i, float(angle), float(frame.timestamp), f"color/{name}", f"depth/{name}", f"mask/{name}")
+            ViewRecord(
+                i,
+                float(angle),
+                float(frame.timestamp),
+                f"color/{name}",
+                f"depth/{name}",
+                f"mask/{name}",
+            )
         )
         if truth:
             gt = rig.camera.ground_truth()  # type: ignore[attr-defined]
@@ -244,7 +256,9 @@ def _capture_sequence(
                 {
                     "index": i,
                     "angle_rad_true": float(gt.plate_angle_rad),
-                    "T_cam_obj": None if gt.T_cam_obj is None else np.asarray(gt.T_cam_obj).tolist(),
+                    "T_cam_obj": None
+                    if gt.T_cam_obj is None
+                    else np.asarray(gt.T_cam_obj).tolist(),
                 }
             )
         progress.view_done(index, i, float(angle))
@@ -269,4 +283,3 @@ def _capture_sequence(
     log.info("sequence %d complete: %d views in %.1f s", index, len(views), result.seconds)
     progress.sequence_done(result)
     return result
-

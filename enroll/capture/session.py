@@ -30,7 +30,9 @@ def _rig_calibration(
     from enroll.calib import load_rig, rig_path  # calibration pulls in cv2.aruco; only needed here
 
     if not rig_path(root).exists() and opts.backend == "mock":
-        log.warning("no rig.json: capturing without T_cam_table (`enroll calibrate --backend mock`)")
+        log.warning(
+            "no rig.json: capturing without T_cam_table (`enroll calibrate --backend mock`)"
+        )
         return None
     return load_rig(root, camera.describe(), intrinsics).T_cam_table_array
 

@@ -56,7 +56,10 @@ def _real_rig(opts: RigOptions, ask: Callable[[str], None]) -> Rig:
     )
     turntable = DynamixelTurntable(
         DynamixelConfig(
-            port=opts.port, baudrate=opts.baudrate, servo_id=opts.servo_id, gear_ratio=opts.gear_ratio
+            port=opts.port,
+            baudrate=opts.baudrate,
+            servo_id=opts.servo_id,
+            gear_ratio=opts.gear_ratio,
         )
     )
     return Rig(camera, turntable, HumanStage(ask))

@@ -75,4 +75,3 @@ def center_of_mass(mesh: trimesh.Trimesh) -> np.ndarray:
     (a scan with holes has no well-defined volume)."""
     solid = mesh if mesh.is_watertight else mesh.convex_hull
     return np.asarray(solid.center_mass, np.float64)
-

@@ -29,7 +29,9 @@ from enroll.geometry import inv_T, make_T, rot_z
 logger = logging.getLogger(__name__)
 
 
-def camera_pose(distance_m: float, elevation_deg: float, target_height_m: float = 0.0) -> np.ndarray:
+def camera_pose(
+    distance_m: float, elevation_deg: float, target_height_m: float = 0.0
+) -> np.ndarray:
     """(4, 4) T_cam_table: the camera on the table's -y side, `distance_m` from the point of the
     axis `target_height_m` above the plate, looking down at it from `elevation_deg`."""
     e = np.radians(elevation_deg)

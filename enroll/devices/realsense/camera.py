@@ -302,7 +302,8 @@ class RealSenseCamera:
         if any(abs(c) > 1e-6 for c in ci.coeffs):
             log.warning(
                 "the colour stream reports %s distortion %s; enroll assumes none",
-                ci.model, list(ci.coeffs),
+                ci.model,
+                list(ci.coeffs),
             )
         self._depth_scale = self._sensor_depth_scale(rs, dev)
         self._align = rs.align(rs.stream.color)
