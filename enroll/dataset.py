@@ -179,7 +179,7 @@ def write_png(path: Path, image: np.ndarray) -> None:
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         with open(path, "wb") as f:
-            f.write(buf.tobytes())
+            f.write(buf)  # the encoded array itself: no 3 MB copy
     except OSError as e:
         raise StorageError(f"cannot write {path}: {e.strerror or e}") from e
 
