@@ -411,23 +411,10 @@ def test_invalid_inputs(rng: np.random.Generator) -> None:
 # ---------------------------------------------------------------- the mock rig
 
 
-def _mock_importable() -> bool:
-    try:
-        from enroll.devices.mock import DEMO_OBJECTS, MockRigConfig, make_mock_rig  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
-@pytest.mark.skipif(not _mock_importable(), reason="enroll.devices.mock cannot be imported")
 def test_mock_rig_iou() -> None:
     """The simulated rig at 320x240: the shiny foil roll (depth holes) and a second object."""
     from enroll.devices.mock import MockRigConfig, SR300_COLOR_640x480, make_mock_rig
 
-    try:
-        from enroll.devices.mock.surfaces import PLATE_RADIUS_M
-    except ImportError:
-        PLATE_RADIUS_M = 0.15
     intr = SR300_COLOR_640x480.scaled(320, 240)
     ious: dict[tuple[str, bool], list[float]] = {}
     for name in ("reynolds_wrap", "hand_weight"):
@@ -437,10 +424,7 @@ def test_mock_rig_iou() -> None:
             rig.stage.clear()
             bg = rig.camera.read()
             rig.stage.place_object(0)
-            # objects may overhang the plate a little
-            vol = PlateVolume(
-                rig.camera.ground_truth().T_cam_table, PLATE_RADIUS_M + 0.1, height_m=0.4
-            )
+            vol = PlateVolume(rig.camera.ground_truth().T_cam_table)  # the capture's own volume
             makers = [
                 MaskMaker(bg.color, bg.depth, bg.intrinsics.K, bg.depth_scale, volume=v)
                 for v in (None, vol)

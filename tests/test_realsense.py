@@ -21,6 +21,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from enroll.devices.base import Camera
+from enroll.devices.mock import MockRigConfig, make_mock_rig
 from enroll.devices.realsense import RealSenseCamera, RealSenseConfig, find_cameras
 from enroll.devices.realsense.processing import StreamMode, choose_mode, median_depth, to_rgb
 from enroll.errors import (
@@ -57,12 +58,9 @@ def small_config(**kw: object) -> RealSenseConfig:
     return RealSenseConfig(**base)  # type: ignore[arg-type]
 
 
-def _mock_scene() -> tuple[np.ndarray, np.ndarray] | None:
-    """(depth, colour) of the simulated rig at K, noise-free, if enroll.devices.mock works."""
-    try:
-        from enroll.devices.mock import MockRigConfig, make_mock_rig
-    except ImportError:
-        return None
+@pytest.fixture(scope="module")
+def scene() -> tuple[np.ndarray, np.ndarray]:
+    """(depth, colour) fed to the software camera: the simulated rig's view, noise-free."""
     # A fixed framing: align's splatting drops whole pixel rows where its rounding falls badly
     # (~5 % here), so the bounds below belong to this scene, not to the mock's current defaults.
     rig = make_mock_rig(
@@ -76,20 +74,9 @@ def _mock_scene() -> tuple[np.ndarray, np.ndarray] | None:
         rig.close()
     # The mock writes depth in its own units; the software camera declares 1/8 mm.
     depth = np.round(frame.depth.astype(np.float64) * frame.depth_scale / DEPTH_UNITS)
-    return depth.astype(np.uint16), frame.color
-
-
-@pytest.fixture(scope="module")
-def scene() -> tuple[np.ndarray, np.ndarray, str]:
-    """The frames fed to the software camera: the mock rig's view when it is there, else a tilted
-    plane with a box on it."""
-    got = _mock_scene()
-    if got is not None:
-        depth, color, kind = got[0].copy(), got[1], "mock"
-    else:
-        depth, color, kind = plane_with_box_depth(K), index_color(K, 0), "synthetic"
+    depth = depth.astype(np.uint16)
     depth[8:28, 270:310] = 0  # a patch with no depth (as in a projector shadow)
-    return depth, color, kind
+    return depth, frame.color
 
 
 def with_index(color: np.ndarray, i: int) -> np.ndarray:
@@ -102,7 +89,7 @@ def with_index(color: np.ndarray, i: int) -> np.ndarray:
 @pytest.fixture
 def soft(scene):
     """A software camera streaming `scene` (identity extrinsic), frame i's index in its colour."""
-    depth, color, _ = scene
+    depth, color = scene
     cam = SoftwareCamera()
     cam.start_feeding(lambda i: (depth, with_index(color, i)))
     yield cam
@@ -208,7 +195,7 @@ def test_live_camera_reports_intrinsics_scale_and_identity(soft) -> None:
 
 
 def test_live_frames_carry_what_was_fed(soft, scene) -> None:
-    fed_depth, fed_color, _ = scene
+    fed_depth, fed_color = scene
     with RealSenseCamera(small_config(), device=soft.device) as cam:
         frames = [cam.read() for _ in range(3)]
     lo, hi = neighbourhood_range(fed_depth)
@@ -315,7 +302,7 @@ def test_alignment_moves_depth_by_the_baseline() -> None:
 
 
 def test_frames_stopping_is_a_timeout(scene) -> None:
-    depth, color, _ = scene
+    depth, color = scene
     sc = SoftwareCamera()
     sc.start_feeding(lambda i: (depth, color) if i < 3 else None)
     try:
@@ -367,7 +354,7 @@ def test_given_device_with_another_serial_is_not_found(soft) -> None:
 
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory, scene) -> Path:
-    depth, color, _ = scene
+    depth, color = scene
     path = tmp_path_factory.mktemp("rs") / "turntable.db3"
     cam = SoftwareCamera()
     record(str(path), cam, [(depth, with_index(color, i)) for i in range(N_RECORDED)])
@@ -376,7 +363,7 @@ def recording(tmp_path_factory, scene) -> Path:
 
 
 def test_playback_delivers_every_recorded_frame_then_ends(recording, scene) -> None:
-    fed_depth, fed_color, _ = scene
+    fed_depth, fed_color = scene
     cam = RealSenseCamera(RealSenseConfig(playback=recording, timeout_ms=10_000))
     with cam:
         frames = [cam.read() for _ in range(N_RECORDED)]
