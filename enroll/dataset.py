@@ -58,6 +58,11 @@ def validate_object_name(name: str) -> str:
     return name
 
 
+def matrix_rows(a: np.ndarray | list[list[float]]) -> tuple[tuple[float, ...], ...]:
+    """A matrix as nested tuples of floats: how frozen records hold K and T_a_b."""
+    return tuple(map(tuple, np.asarray(a, dtype=np.float64).tolist()))
+
+
 def now_iso() -> str:
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
 
@@ -76,7 +81,7 @@ class CameraRecord:
 
     @classmethod
     def from_intrinsics(cls, intr: Intrinsics, depth_scale: float) -> CameraRecord:
-        return cls(tuple(map(tuple, intr.K.tolist())), intr.width, intr.height, float(depth_scale))
+        return cls(matrix_rows(intr.K), intr.width, intr.height, float(depth_scale))
 
     @property
     def intrinsics(self) -> Intrinsics:
@@ -113,12 +118,12 @@ class SequenceRecord:
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> SequenceRecord:
-        cam = CameraRecord(**{**d["camera"], "K": tuple(map(tuple, d["camera"]["K"]))})
+        cam = CameraRecord(**{**d["camera"], "K": matrix_rows(d["camera"]["K"])})
         T = d.get("T_cam_table")
         return cls(
             complete=bool(d["complete"]),
             camera=cam,
-            T_cam_table=None if T is None else tuple(map(tuple, T)),
+            T_cam_table=None if T is None else matrix_rows(T),
             backend=d.get("backend", {}),
             views=tuple(ViewRecord(**v) for v in d["views"]),
             created=d.get("created", ""),

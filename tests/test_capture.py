@@ -10,7 +10,7 @@ import pytest
 from rigs import SMALL
 
 from enroll.capture.capture import CaptureConfig, capture_object, view_angles
-from enroll.dataset import ObjectDir, read_json
+from enroll.dataset import ObjectDir, matrix_rows, read_json
 from enroll.devices.mock import MockRigConfig, make_mock_rig
 from enroll.errors import DeviceDisconnectedError, DeviceTimeoutError, StorageError
 from enroll.geometry import inv_T, rot_z, rotation_angle
@@ -127,9 +127,7 @@ def test_full_disk_mid_sequence_leaves_no_complete_sequence(
 def test_sequence_json_copies_calibration(tmp_path: Path) -> None:
     T = np.eye(4)
     T[:3, 3] = [0.01, 0.02, 0.5]
-    cfg = replace(
-        _config(tmp_path, sequences=1, views=2), T_cam_table=tuple(map(tuple, T.tolist()))
-    )
+    cfg = replace(_config(tmp_path, sequences=1, views=2), T_cam_table=matrix_rows(T))
     capture_object(_rig(), cfg)
     rec = read_json(ObjectDir(tmp_path, "epsom_salts").sequence(0).path / "sequence.json")
     np.testing.assert_allclose(rec["T_cam_table"], T)

@@ -25,7 +25,7 @@ from enroll.clouds import (
     write_model_cloud,
     write_sequence_cloud,
 )
-from enroll.dataset import ObjectDir, SequenceDir, write_json
+from enroll.dataset import ObjectDir, SequenceDir, matrix_rows, write_json
 from enroll.devices.base import Intrinsics
 from enroll.devices.mock import MockRigConfig, SR300_COLOR_640x480, demo_mesh, make_mock_rig
 from enroll.errors import EnrollError, StorageError
@@ -176,7 +176,7 @@ def captured(tmp_path_factory: pytest.TempPathFactory) -> tuple[ObjectDir, np.nd
                 root=root,
                 sequences=2,
                 views=8,
-                T_cam_table=tuple(map(tuple, T.tolist())),
+                T_cam_table=matrix_rows(T),
             ),
         )
     return ObjectDir(root, OBJECT), T

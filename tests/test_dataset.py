@@ -18,6 +18,7 @@ from enroll.dataset import (
     SequenceRecord,
     ViewRecord,
     list_objects,
+    matrix_rows,
     read_png,
     validate_object_name,
     write_png,
@@ -57,7 +58,7 @@ def _record() -> SequenceRecord:
         )
         for i in range(3)
     )
-    T = tuple(map(tuple, np.eye(4).tolist()))
+    T = matrix_rows(np.eye(4))
     return SequenceRecord(
         True, CameraRecord.from_intrinsics(intr, 0.000125), T, {"camera": {"backend": "x"}}, views
     )

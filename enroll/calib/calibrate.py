@@ -28,6 +28,7 @@ from enroll.calib.rigfile import (
     DepthCheck,
     RigCalibration,
 )
+from enroll.dataset import matrix_rows
 from enroll.devices.base import Intrinsics, RGBDFrame, Rig
 from enroll.geometry import make_T, rot_z
 
@@ -184,7 +185,7 @@ def calibrate_views(
     for w in warnings:
         log.warning("calibration: %s", w)
     return RigCalibration(
-        T_cam_table=tuple(map(tuple, T_cam_table.tolist())),
+        T_cam_table=matrix_rows(T_cam_table),
         reprojection_rms_px=fit.reprojection_rms_px,
         axis_residuals=AxisResiduals(
             rot_mean_deg=float(fit.view_rot_err_deg.mean()),

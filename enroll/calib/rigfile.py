@@ -45,7 +45,7 @@ import numpy as np
 
 from enroll.calib.board import BoardSpec
 from enroll.calib.fit import EncoderCheck
-from enroll.dataset import now_iso, read_json, write_json
+from enroll.dataset import matrix_rows, now_iso, read_json, write_json
 from enroll.devices.base import Intrinsics
 from enroll.errors import EnrollError
 
@@ -76,7 +76,7 @@ class CameraIdentity:
             backend=str(describe.get("backend", "")),
             model=str(describe.get("model", "")),
             serial=str(describe.get("serial", "")),
-            K=tuple(map(tuple, intrinsics.K.tolist())),
+            K=matrix_rows(intrinsics.K),
             width=int(intrinsics.width),
             height=int(intrinsics.height),
         )
@@ -179,7 +179,7 @@ class RigCalibration:
         if T.shape != (4, 4):
             raise ValueError("T_cam_table is not 4x4")
         return cls(
-            T_cam_table=tuple(map(tuple, T.tolist())),
+            T_cam_table=matrix_rows(T),
             reprojection_rms_px=float(d["reprojection_rms_px"]),
             axis_residuals=AxisResiduals(
                 rot_mean_deg=float(a["rot_mean_deg"]),
@@ -203,7 +203,7 @@ class RigCalibration:
                 backend=str(c.get("backend", "")),
                 model=str(c.get("model", "")),
                 serial=str(c.get("serial", "")),
-                K=tuple(map(tuple, np.asarray(c["K"], dtype=np.float64).tolist())),
+                K=matrix_rows(c["K"]),
                 width=int(c["width"]),
                 height=int(c["height"]),
             ),

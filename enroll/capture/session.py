@@ -7,8 +7,6 @@ from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
-
 from enroll.capture.capture import (
     CaptureConfig,
     CaptureProgress,
@@ -25,7 +23,7 @@ log = logging.getLogger(__name__)
 
 def _rig_calibration(
     root: Path, opts: RigOptions, camera: Camera, intrinsics: Intrinsics
-) -> np.ndarray | None:
+) -> tuple[tuple[float, ...], ...] | None:
     """T_cam_table from <root>/rig.json, checked against this camera; None on an uncalibrated mock."""
     from enroll.calib import load_rig, rig_path  # calibration pulls in cv2.aruco; only needed here
 
@@ -34,7 +32,7 @@ def _rig_calibration(
             "no rig.json: capturing without T_cam_table (`enroll calibrate --backend mock`)"
         )
         return None
-    return load_rig(root, camera.describe(), intrinsics).T_cam_table_array
+    return load_rig(root, camera.describe(), intrinsics).T_cam_table
 
 
 def run_capture(
@@ -51,8 +49,7 @@ def run_capture(
     with rig:
         probe = rig.camera.read()
         T = _rig_calibration(config.root, opts, rig.camera, probe.intrinsics)
-        T_rows = None if T is None else tuple(map(tuple, T.tolist()))
-        cfg = replace(config, T_cam_table=T_rows)
+        cfg = replace(config, T_cam_table=T)
         result = capture_object(rig, cfg, progress)
     if T is not None:
         from enroll.clouds import write_sequence_cloud
