@@ -1,13 +1,16 @@
 """Alignment accuracy and speed on the simulated rig: `enroll align --auto` end to end.
 
     python benchmarks/bench_align.py [--objects epsom_salts,...] [--models PATH[:SCALE],...]
-                                     [--views 20] [--root DIR]
+                                     [--symmetry NAME=SPEC ...] [--views 20] [--root DIR]
 
 Per object: calibrate the mock rig (once per root), capture three resting poses (`enroll
 capture` on the mock rig; --models simulates a textured mesh you did not design, scaled by
 SCALE to metres, e.g. pybullet's data folder: `pip download --no-deps pybullet` and unzip its
 pybullet_data/), then run the automatic alignment and compare each sequence's pose relative to
-the reference with the simulator's truth, modulo the object's true (geometric) symmetry.
+the reference with the simulator's truth, modulo the object's true (geometric) symmetry:
+TRUE_SYMMETRY for the demo objects, `--symmetry NAME=SPEC` for a mesh (SPEC as `enroll align
+--symmetry` takes it, in the mesh's own axes about its centre; a torus lying in its xz-plane:
+`torus_textured=y:continuous,x:2`), none otherwise.
 Columns: rotation error (deg), translation error at the object's centre (mm), margin to the
 distinct runner-up, how far the surface moves off itself under the error (99th percentile
 of each surface point's distance to the nearest surface point, mm: small when the error is a
@@ -83,9 +86,16 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--objects", default=",".join(DEMO_OBJECTS))
     ap.add_argument("--models", default="")
+    ap.add_argument("--symmetry", action="append", default=[], metavar="NAME=SPEC")
     ap.add_argument("--views", type=int, default=20)
     ap.add_argument("--root", type=Path, default=None)
     args = ap.parse_args()
+    true_symmetry = dict(TRUE_SYMMETRY)
+    for item in args.symmetry:
+        name, sep, spec = item.partition("=")
+        if not sep:
+            ap.error(f"--symmetry {item!r}: write NAME=SPEC, e.g. torus_textured=y:continuous,x:2")
+        true_symmetry[name] = spec
     tmp = tempfile.TemporaryDirectory()
     root = args.root or Path(tmp.name)
     run_calibration(RigOptions(backend="mock"), root, quiet) if not (
@@ -111,7 +121,7 @@ def main() -> None:
         c0, w0 = time.process_time(), time.perf_counter()
         r = run_auto(obj)
         wall, cpu = time.perf_counter() - w0, time.process_time() - c0
-        sym = SymmetrySpec.parse(TRUE_SYMMETRY.get(name, "none"))
+        sym = SymmetrySpec.parse(true_symmetry.get(name, "none"))
         mesh = demo_mesh(name) if model is None else trimesh.load(model, force="mesh")
         center = np.asarray(mesh.vertices).mean(0)
         surface = trimesh.sample.sample_surface(mesh, 20000, seed=0)[0] - center
