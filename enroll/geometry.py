@@ -8,6 +8,8 @@ obj (the object frame chosen in alignment).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -38,11 +40,24 @@ def rot_z(theta: float) -> np.ndarray:
 
 
 def rot_axis(axis: np.ndarray, theta: float) -> np.ndarray:
-    """(3, 3) rotation by `theta` about the (3,) `axis` (normalised here), Rodrigues."""
-    a = np.asarray(axis, dtype=np.float64)
-    a = a / np.linalg.norm(a)
-    K = skew(a)
-    return np.eye(3) + np.sin(theta) * K + (1.0 - np.cos(theta)) * (K @ K)
+    """(3, 3) rotation by `theta` about the (3,) `axis` (normalised here), Rodrigues:
+    R = cos θ · I + sin θ · [a]x + (1 − cos θ) · a aᵀ. A zero axis gives NaNs."""
+    # plain floats: the compositor calls this per sample, where numpy's per-call cost was 35 µs
+    x, y, z = np.asarray(axis, dtype=np.float64).reshape(3).tolist()
+    n = math.sqrt(x * x + y * y + z * z)
+    if n == 0.0:
+        return np.full((3, 3), np.nan)
+    x, y, z = x / n, y / n, z / n
+    c, s = math.cos(theta), math.sin(theta)
+    C = 1.0 - c
+    xC, yC, zC = x * C, y * C, z * C
+    return np.array(
+        [
+            [c + x * xC, x * yC - z * s, x * zC + y * s],
+            [y * xC + z * s, c + y * yC, y * zC - x * s],
+            [z * xC - y * s, z * yC + x * s, c + z * zC],
+        ]
+    )
 
 
 def skew(v: np.ndarray) -> np.ndarray:

@@ -186,3 +186,7 @@ def test_plate_origin_stays_at_the_table_origin(
         g.transform_points(T_cam_table, on_axis),
         atol=1e-9,
     )
+
+
+def test_rot_axis_of_a_zero_axis_is_nan() -> None:
+    assert np.isnan(g.rot_axis([0.0, 0.0, 0.0], 0.3)).all()

@@ -123,6 +123,15 @@ def window_margin(blend: str, feather_px: float) -> int:
     return int(np.ceil(4 * feather_px)) + 2 if blend == "feather" and feather_px > 0 else 1
 
 
+def nearest_depth(depth: np.ndarray, mask: np.ndarray) -> float | None:
+    """The least nonzero value of the (h, w) uint16 `depth` where the (h, w) bool `mask` is
+    set, or None if there is none (0 = no depth)."""
+    # 0 - 1 wraps to 65535, so one masked minimum of depth - 1 skips the zeros (numpy's
+    # masked selection and its nonzero test cost three passes more)
+    low, _, at, _ = cv2.minMaxLoc(depth - np.uint16(1), mask.view(np.uint8))
+    return None if at[0] < 0 or low >= 65535.0 else low + 1.0  # at (-1, -1): an empty mask
+
+
 def compose_pose(
     src: WarpSource,
     K: np.ndarray,
@@ -181,10 +190,11 @@ def compose_pose(
         sil_w, occluders, rng, config.max_occlusion, config.max_occluders, origin=(wx0, wy0)
     )
     if placements:
-        has_d = (sil_w & (d > 0)).view(np.uint8)
-        near = cv2.minMaxLoc(d, has_d)[0] if cv2.countNonZero(has_d) else t_obj[2] / depth_scale
+        near = nearest_depth(d, sil_w)
+        if near is None:  # no depth on the silhouette: the origin's
+            near = float(t_obj[2]) / depth_scale
         for pl in placements:
-            paste(rgb, out_d, occluders[pl.patch], pl.x, pl.y, float(near), 0.01 / depth_scale)
+            paste(rgb, out_d, occluders[pl.patch], pl.x, pl.y, near, 0.01 / depth_scale)
         vis_w = sil_w & ~cover
     else:
         vis_w = sil_w

@@ -17,14 +17,19 @@ from enroll.synth.blend import copy_masked
 
 
 def crop_origin(p: np.ndarray, jitter: np.ndarray, size: int) -> tuple[int, int]:
-    """(x0, y0): integer top-left pixel of the crop centred on p (2,) + jitter (2,)."""
-    c = np.asarray(p, np.float64) + np.asarray(jitter, np.float64) - (size - 1) / 2
-    return int(np.rint(c[0])), int(np.rint(c[1]))
+    """(x0, y0): integer top-left pixel of the crop centred on p (2,) + jitter (2,), rounded
+    half to even (np.rint's rule)."""
+    # plain floats (one crop per sample): Python's round() is np.rint's half-to-even
+    (px, py), (jx, jy) = np.asarray(p, np.float64).tolist(), np.asarray(jitter, np.float64).tolist()
+    h = (size - 1) / 2
+    return int(round(px + jx - h)), int(round(py + jy - h))
 
 
 def xy_target(p_crop: np.ndarray, size: int) -> np.ndarray:
     """(2,) float32: crop pixel p (2,) as the network's xy in [-1, 1]."""
-    return ((np.asarray(p_crop, np.float64) - (size - 1) / 2) / (size / 2)).astype(np.float32)
+    px, py = np.asarray(p_crop, np.float64).tolist()
+    h, r = (size - 1) / 2, size / 2
+    return np.array([(px - h) / r, (py - h) / r], np.float32)
 
 
 def xy_to_pixel(xy: np.ndarray, size: int) -> np.ndarray:

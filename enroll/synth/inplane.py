@@ -119,8 +119,9 @@ class WarpSource:
     identically). depth: (h, w) uint16. origin: (x, y) of rgba[0, 0] in the view. box:
     (x0, y0, x1, y1) the mask's bounding box, view pixels (x0 = x1 for an empty mask).
     reach: (M, 2) float64 view points whose convex hull holds every mask pixel's square grown
-    by a pixel (bilinear reach): the convex hull of the mask, its vertices moved ±1.5 pixels
-    (an object rarely fills its box: the hull's image is a tighter window than the box's).
+    by a pixel (bilinear reach): the vertices of the hull of the mask's hull vertices moved
+    ±1.5 pixels (an object rarely fills its box: the hull's image is a tighter window than the
+    box's).
     """
 
     rgba: np.ndarray
@@ -163,7 +164,10 @@ def _reach(mask: np.ndarray, box: Rect) -> np.ndarray:
     hull = cv2.convexHull(np.concatenate(contours).reshape(-1, 2)).reshape(-1, 2)
     c = hull.astype(np.float64) + (x0, y0)
     d = np.array([[-1.5, -1.5], [-1.5, 1.5], [1.5, -1.5], [1.5, 1.5]])
-    return (c[:, None, :] + d[None]).reshape(-1, 2)
+    grown = (c[:, None, :] + d[None]).reshape(-1, 2)
+    # only the hull's vertices bound a window (a camera rotation maps hulls to hulls), about a
+    # third of the points to map per sample; half pixels are exact in float32
+    return cv2.convexHull(grown.astype(np.float32)).reshape(-1, 2).astype(np.float64)
 
 
 def warped_reach(points: np.ndarray, H: np.ndarray, width: int, height: int, margin: int) -> Rect:
@@ -176,15 +180,19 @@ def warped_reach(points: np.ndarray, H: np.ndarray, width: int, height: int, mar
     """
     if len(points) == 0:
         return (0, 0, 0, 0)
-    p = np.asarray(points, np.float64) @ np.asarray(H, np.float64)[:, :2].T + np.asarray(H)[:, 2]
-    w = p[:, 2]
-    if w.min() <= 1e-9:
+    # homogeneous images in one OpenCV call, the rest on a few dozen plain floats: numpy's
+    # reductions cost about 5 µs each, per sample
+    p = cv2.transform(np.asarray(points, np.float64).reshape(-1, 1, 2), np.asarray(H, np.float64))
+    xs, ys, ws = p.reshape(-1, 3).T.tolist()
+    if min(ws) <= 1e-9:
         return (0, 0, int(width), int(height))
-    us, vs = p[:, 0] / w, p[:, 1] / w
-    u0 = min(max(math.floor(us.min()) - margin, 0), width)
-    v0 = min(max(math.floor(vs.min()) - margin, 0), height)
-    u1 = min(max(math.ceil(us.max()) + 1 + margin, 0), width)
-    v1 = min(max(math.ceil(vs.max()) + 1 + margin, 0), height)
+    us = [x / w for x, w in zip(xs, ws)]
+    vs = [y / w for y, w in zip(ys, ws)]
+    umin, vmin, umax, vmax = min(us), min(vs), max(us), max(vs)
+    u0 = min(max(math.floor(umin) - margin, 0), width)
+    v0 = min(max(math.floor(vmin) - margin, 0), height)
+    u1 = min(max(math.ceil(umax) + 1 + margin, 0), width)
+    v1 = min(max(math.ceil(vmax) + 1 + margin, 0), height)
     if u0 >= u1 or v0 >= v1:
         return (0, 0, 0, 0)
     return (int(u0), int(v0), int(u1), int(v1))
