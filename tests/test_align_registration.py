@@ -177,6 +177,25 @@ def test_evidence_does_not_contradict_a_thin_part_a_pixel_off_its_depth() -> Non
     assert evidence(_on_column(K, 24, 0.48, rows), stack).violate == 1.0
 
 
+def test_in_plain_sight_only_where_a_view_measured_the_place() -> None:
+    """A surface at a point would have been measured where a view measured depth at its pixel
+    no nearer than the point; a pixel without depth (a shiny part), or a point behind what the
+    view measured, says nothing."""
+    from enroll.align.evidence import in_plain_sight
+    from enroll.align.views import ViewData
+
+    K, T = _looking_down(0.5)
+    depth = np.full((40, 40), 0.5, np.float32)  # the plate
+    depth[:, 20] = 0.48  # a bar 20 mm high
+    depth[:, 22] = 0.0  # no depth
+    stack = ViewStack((ViewData(K, T, np.zeros((40, 40), bool), depth),), EvidenceConfig())
+    rows = range(10, 30)
+    assert in_plain_sight(_on_column(K, 24, 0.47, rows), stack).all()  # in the air over the plate
+    assert in_plain_sight(_on_column(K, 20, 0.479, rows), stack).all()  # on the bar
+    assert not in_plain_sight(_on_column(K, 20, 0.49, rows), stack).any()  # inside the bar
+    assert not in_plain_sight(_on_column(K, 22, 0.47, rows), stack).any()  # no depth there
+
+
 def test_point_rows_hold_a_flat_object_in_its_plane() -> None:
     """Plane rows alone leave a flat cloud free to slide and turn in its own plane (every
     normal is nearly +z), so noise moves it there: started at the truth, two noisy samplings

@@ -109,3 +109,32 @@ def test_a_small_handle_breaks_the_turns_about_a_mugs_axis() -> None:
     (E,) = det.spec.discrete
     F = det.axes @ np.asarray(E) @ det.axes.T  # in the points' frame
     assert rotation_angle(F @ (R @ rot_axis([1, 0, 0], np.pi) @ R.T).T) < np.radians(15)
+
+
+def test_a_hole_the_views_did_not_measure_keeps_a_cylinders_axis() -> None:
+    """A roll of shiny foil is measured on a fraction of its pixels: its scan has holes, and
+    a turn about its axis moves points of the scan into them, off the model (7 to 14 % of
+    it here, more than a mug's handle). Where the views measured nothing, they do not count; a handle
+    turned into the air, which the views saw through, still does."""
+    cyl = trimesh.creation.cylinder(radius=0.04, height=0.10, sections=128)
+    p, n = _sampled(cyl)
+    p = p + np.random.default_rng(1).normal(0, 0.0004, p.shape)  # scan noise
+
+    def in_hole(q: np.ndarray) -> np.ndarray:
+        ang = np.degrees(np.arctan2(q[:, 1], q[:, 0]))
+        return (np.hypot(q[:, 0], q[:, 1]) > 0.03) & (ang > 0) & (ang < 80) & (q[:, 2] > -0.03)
+
+    keep = ~in_hole(p)
+    p, n = p[keep], n[keep]
+    assert detect(p, n).spec.axis() is None  # the hole breaks the turns
+    det = detect(p, n, measured=lambda q: ~in_hole(q))
+    assert det.spec.axis() is not None
+    assert abs(abs(det.axes[:, 2] @ [0.0, 0.0, 1.0]) - 1.0) < 0.01
+    # the mug: its handle turned lands where the views measured the plate behind it
+    cyl = trimesh.creation.cylinder(radius=0.04, height=0.10, sections=128)
+    handle = trimesh.creation.torus(major_radius=0.015, minor_radius=0.004)
+    handle.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
+    handle.apply_translation([0.049, 0, 0])
+    p, n = _sampled(trimesh.util.concatenate([cyl, handle]))
+    p = p + np.random.default_rng(1).normal(0, 0.0004, p.shape)
+    assert detect(p, n, measured=lambda q: np.ones(len(q), bool)).spec.axis() is None

@@ -12,13 +12,14 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
+from enroll.align.evidence import EvidenceConfig, ViewStack, in_plain_sight
 from enroll.align.registration import Prepared, Registration, RegistrationConfig, prepare, register
 from enroll.align.state import AlignmentState, SequenceFit
 from enroll.align.symmetry import Detection, detect
 from enroll.align.views import SequenceData, load_object
 from enroll.clouds import Alignment, write_model_cloud
 from enroll.dataset import ObjectDir
-from enroll.geometry import make_T, transform_points
+from enroll.geometry import inv_T, make_T, transform_points
 from enroll.symmetry import SymmetrySpec
 
 log = logging.getLogger(__name__)
@@ -90,7 +91,24 @@ def propose_symmetry(data: list[SequenceData], state: AlignmentState) -> Detecti
         np.asarray(m.normals),
         up=np.array([0.0, 0.0, 1.0]),
         colors=np.asarray(m.colors) if m.has_colors() else None,
+        measured=measured_by_views(data, state),
     )
+
+
+def measured_by_views(
+    data: list[SequenceData], state: AlignmentState, config: EvidenceConfig = EvidenceConfig()
+):
+    """(M, 3) points in the reference plate frame -> (M,) bool: some view of some sequence
+    had the place in plain sight and measured depth there (`evidence.in_plain_sight`)."""
+    stacks = [(inv_T(state.T_ref(d.name)), ViewStack(d.views, config)) for d in data]
+
+    def measured(points_ref: np.ndarray) -> np.ndarray:
+        out = np.zeros(len(points_ref), bool)
+        for T_s_ref, stack in stacks:
+            out |= in_plain_sight(transform_points(T_s_ref, points_ref), stack, config)
+        return out
+
+    return measured
 
 
 def center_frame(data: list[SequenceData], state: AlignmentState, axes: np.ndarray) -> np.ndarray:

@@ -81,13 +81,12 @@ class ViewStack:
         self.near_flat = self.depth_near.ravel()
 
 
-def evidence(
-    points_plate: np.ndarray, stack: ViewStack, config: EvidenceConfig = EvidenceConfig()
-) -> Evidence:
-    """Classify (N, 3) points given in the plate frame of the sequence whose views `stack` holds."""
-    n = len(points_plate)
-    if n == 0:
-        return Evidence(0.0, 0.0, 1.0, 0)
+def _project(
+    points_plate: np.ndarray, stack: ViewStack
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(inside (V, N) bool: the point projects into view v's image in front of its camera,
+    flat (V, N): its pixel's index into the stacked images (0 where not inside), z (V, N):
+    its depth in each camera) of (N, 3) points in the stack's plate frame."""
     P = stack.P  # (V, 3, 4): pixel rows times depth, then depth
     pc = np.matmul(P[:, :, :3], points_plate.T) + P[:, :, 3:]  # (V, 3, N)
     z = pc[:, 2]
@@ -96,8 +95,19 @@ def evidence(
     u = np.rint(pc[:, 0] / zs)
     v = np.rint(pc[:, 1] / zs)
     inside = front & (u >= 0) & (u < stack.w) & (v >= 0) & (v < stack.h)
-    # one flat index into the stacked images serves all three look-ups
+    # one flat index into the stacked images serves every look-up
     flat = np.where(inside, (stack.view_offset + v * stack.w + u), 0).astype(np.intp)
+    return inside, flat, z
+
+
+def evidence(
+    points_plate: np.ndarray, stack: ViewStack, config: EvidenceConfig = EvidenceConfig()
+) -> Evidence:
+    """Classify (N, 3) points given in the plate frame of the sequence whose views `stack` holds."""
+    n = len(points_plate)
+    if n == 0:
+        return Evidence(0.0, 0.0, 1.0, 0)
+    inside, flat, z = _project(points_plate, stack)
     in_mask = stack.mask_flat[flat] & inside
     d = stack.depth_flat[flat]
     has_d = in_mask & (d > 0)
@@ -118,6 +128,21 @@ def evidence(
     agree = ~violate & (on_surface.sum(0) > 0)
     hidden = ~violate & ~agree
     return Evidence(float(agree.mean()), float(hidden.mean()), float(violate.mean()), int(n))
+
+
+def in_plain_sight(
+    points_plate: np.ndarray, stack: ViewStack, config: EvidenceConfig = EvidenceConfig()
+) -> np.ndarray:
+    """(N,) bool: points (N, 3) in the stack's plate frame that some view had in plain sight:
+    it measured depth at the point's pixel, and not nearer than the point (by more than
+    `surface_tol_m`: nothing in front hid it). A surface there would have been measured.
+    Where every view measured nothing (a shiny part, a hole in the scan) or saw something in
+    front of the point, the views cannot tell whether a surface is there."""
+    if len(points_plate) == 0:
+        return np.zeros(0, bool)
+    inside, flat, z = _project(points_plate, stack)
+    # no depth (0) fails the test for any point in front of the camera
+    return np.any(inside & (z <= stack.depth_flat[flat] + config.surface_tol_m), axis=0)
 
 
 def pair_evidence(

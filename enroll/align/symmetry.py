@@ -7,10 +7,15 @@ A scan's principal axes are only roughly its symmetry axes, so each axis is firs
 registering the model turned 180° about it onto itself. A candidate passes when the turned
 model lies on the model (trimmed point-to-plane residual within `max_residual_m`, hardly any
 point off the surface) and keeps its print (chromaticity matches where the points land).
+
+With the views (`measured`), a turned point that lands off the model counts only where a view
+had that place in plain sight and measured something else: a scan's holes (a shiny foil roll
+measured on a third of its pixels) are unmeasured, a handle turned into the air is not.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,8 +35,9 @@ CONTINUOUS_TEST_DEG = (37.0, 97.0, 151.0)
 class DetectConfig:
     """max_residual_m: trimmed point-to-plane residual a turn may leave. max_off_surface: share
     of points it may move farther than OFF_SURFACE_M off the model: a scan's rims and holes
-    leave under 4 % off under the demo objects' true symmetries, while a mug's handle (about
-    6 % of its surface) must break the turns about its axis."""
+    leave under 4 % off under the demo objects' true symmetries (where the views tell a hole
+    from the air; without them a shiny foil roll's holes left up to 8 %), while a mug's handle
+    (about 6 % of its surface) must break the turns about its axis."""
 
     max_residual_m: float = 0.0008
     max_off_surface: float = 0.05
@@ -68,14 +74,25 @@ class Detection:
         return make_T(self.axes, self.center)
 
 
-class _Model:
-    """The whole model as the target: a k-d tree with its points, normals and colours."""
+Measured = Callable[[np.ndarray], np.ndarray]
 
-    def __init__(self, points: np.ndarray, normals: np.ndarray, colors: np.ndarray | None) -> None:
+
+class _Model:
+    """The whole model as the target: a k-d tree with its points, normals and colours, and
+    what the views measured (`detect`'s `measured`, or None)."""
+
+    def __init__(
+        self,
+        points: np.ndarray,
+        normals: np.ndarray,
+        colors: np.ndarray | None,
+        measured: Measured | None = None,
+    ) -> None:
         self.tree = cKDTree(points)
         self.points = points
         self.normals = normals
         self.colors = colors
+        self.measured = measured
 
 
 def _colour_match(T: np.ndarray, p: np.ndarray, rgb: np.ndarray, model: _Model) -> float:
@@ -99,13 +116,16 @@ def _residual(T: np.ndarray, p: np.ndarray, model: _Model) -> tuple[float, float
     of a third of a voxel; trimmed, as a scan's rim and holes are not symmetric. But a turn
     can move points off the surface within its plane (a square's corner turned 37° past the
     edge stays in the top face's plane): the share of points farther than OFF_SURFACE_M from
-    any model point catches that.
+    any model point catches that (with the views, only where they measured that place).
     """
     q = transform_points(T, p)
     d_pp, idx = model.tree.query(q)
     d = np.abs(np.einsum("ij,ij->i", q - model.points[idx], model.normals[idx]))
     d = np.sort(d)[: int(0.9 * len(d))]
-    return float(d.mean()), float(np.mean(d_pp > OFF_SURFACE_M))
+    off = d_pp > OFF_SURFACE_M
+    if model.measured is not None and off.any():
+        off[off] = model.measured(q[off])
+    return float(d.mean()), float(np.mean(off))
 
 
 def _test(
@@ -184,8 +204,11 @@ def detect(
     config: DetectConfig = DetectConfig(),
     up: np.ndarray | None = None,
     colors: np.ndarray | None = None,
+    measured: Measured | None = None,
 ) -> Detection:
-    """Symmetries of a merged model (N, 3) points with outward normals (N, 3).
+    """Symmetries of a merged model (N, 3) points with outward normals (N, 3). measured: the
+    views' say, (M, 3) points (the model's frame) -> (M,) bool, True where some view had the
+    place in plain sight and measured depth there (`evidence.in_plain_sight`).
 
     The returned frame has z along the symmetry axis found (continuous first, then the highest
     order); without one, z is the principal axis nearest `up` (the reference plate's z).
@@ -193,7 +216,7 @@ def detect(
     rng = np.random.default_rng(0)
     pick = rng.choice(len(points), min(config.points, len(points)), replace=False)
     p, n = points[pick], normals[pick]
-    tree = _Model(points, normals, colors)
+    tree = _Model(points, normals, colors, measured)
     rgb = None if colors is None else colors[pick]
     # the colour match of the model with itself one voxel off: what a true symmetry keeps
     base = 1.0
