@@ -641,23 +641,22 @@ def overlap(
     return float(ok.mean()), float(np.sqrt(np.mean(d[ok] ** 2)))
 
 
-def _same(T1: np.ndarray, T2: np.ndarray, center: np.ndarray, deg: float, m: float) -> bool:
-    D = inv_T(T2) @ T1
-    moved = transform_points(D, center[None])[0] - center
-    return bool(np.degrees(rotation_angle(D[:3, :3])) < deg and np.linalg.norm(moved) < m)
-
-
-def _distinct(
-    h: Hypothesis, kept: list[Hypothesis], center: np.ndarray, config: RegistrationConfig
+def _near_any(
+    T: np.ndarray, kept: list[np.ndarray], center: np.ndarray, deg: float, m: float
 ) -> bool:
-    for k in kept:
-        D = inv_T(k.T_b_a) @ h.T_b_a
-        if (
-            np.degrees(rotation_angle(D[:3, :3])) < config.distinct_deg
-            and np.linalg.norm(transform_points(D, center[None])[0] - center) < config.distinct_m
-        ):
-            return False
-    return True
+    """Whether T (4, 4) lies within `deg` degrees and `m` metres (how far the motion between
+    them moves `center` (3,)) of any of `kept` (each (4, 4)). One batched test: register
+    asks it of every start and answer against all kept so far."""
+    if not kept:
+        return False
+    K = np.asarray(kept)
+    Rk, tk = K[:, :3, :3], K[:, :3, 3]
+    R, t = T[:3, :3], T[:3, 3]
+    # D = inv(T_k) · T: rotation R_kᵀ R, and where it takes the centre
+    cos = (np.einsum("kji,ji->k", Rk, R) - 1.0) / 2.0
+    moved = np.einsum("kji,kj->ki", Rk, (R @ center + t)[None] - tk) - center
+    near = (cos > np.cos(np.radians(deg))) & (np.linalg.norm(moved, axis=1) < m)
+    return bool(near.any())
 
 
 def register(
@@ -672,7 +671,7 @@ def register(
     starts: list[tuple[str, np.ndarray]] = []
     for source, T0 in hypotheses(a, b, config):
         # a start next to one already kept ends where that one does
-        if not any(_same(T0, Tk, a.center, config.start_deg, config.start_m) for _, Tk in starts):
+        if not _near_any(T0, [Tk for _, Tk in starts], a.center, config.start_deg, config.start_m):
             starts.append((source, T0))
     Ts, fits, rmses = batch_icp(
         a.coarse[sub],
@@ -690,14 +689,15 @@ def register(
     )
     for (source, _), T, fit, rmse in zip(starts, Ts, fits, rmses):
         # many starts converge to one answer: score each answer once
-        if any(_same(T, Tk, a.center, config.same_deg, config.same_m) for Tk in converged):
+        if _near_any(T, converged, a.center, config.same_deg, config.same_m):
             continue
         converged.append(T)
         scored.append(score(T, a, b, config, source, float(fit), float(rmse)))
     scored.sort(key=lambda h: -h.score)
+    apart = (config.distinct_deg, config.distinct_m)
     distinct: list[Hypothesis] = []
     for h in scored:
-        if _distinct(h, distinct, a.center, config):
+        if not _near_any(h.T_b_a, [k.T_b_a for k in distinct], a.center, *apart):
             distinct.append(h)
     # the fine ICP on the few best: a coarse runner-up can overtake once refined
     n = config.refine_best
@@ -717,6 +717,6 @@ def register(
         finals = sorted((rest(h, a, b, config) for h in finals), key=lambda h: -h.score)
     out: list[Hypothesis] = []
     for h in finals + distinct[n:]:
-        if _distinct(h, out, a.center, config):
+        if not _near_any(h.T_b_a, [k.T_b_a for k in out], a.center, *apart):
             out.append(h)
     return Registration(out[0], tuple(out), time.perf_counter() - t0)
