@@ -138,3 +138,19 @@ def test_a_hole_the_views_did_not_measure_keeps_a_cylinders_axis() -> None:
     p, n = _sampled(trimesh.util.concatenate([cyl, handle]))
     p = p + np.random.default_rng(1).normal(0, 0.0004, p.shape)
     assert detect(p, n, measured=lambda q: np.ones(len(q), bool)).spec.axis() is None
+
+
+@pytest.mark.parametrize("turn", [0.5, 1.3, 2.2])
+def test_a_scan_sampled_unevenly_along_its_axis_keeps_its_flip(turn: float) -> None:
+    """A foil roll's shiny half is measured on fewer pixels than its paper half: the scan's
+    centroid slides along the roll's axis, and a half-turn about a perpendicular axis through
+    it puts each end centimetres past the other (a cylinder turned about the wrong centre
+    cannot slide back). The box's centre is the roll's."""
+    roll = trimesh.creation.cylinder(radius=0.03, height=0.26, sections=128)
+    p, n = _sampled(roll)
+    p = p + np.random.default_rng(1).normal(0, 0.0004, p.shape)
+    sparse = (p[:, 2] > 0.0) & (np.random.default_rng(2).random(len(p)) < 0.7)
+    p, n = p[~sparse], n[~sparse]
+    R = rot_axis([1, 2, 0], turn)
+    det = detect(p @ R.T, n @ R.T)
+    assert det.spec.axis() is not None and len(det.spec.discrete) == 1  # z:continuous and a flip

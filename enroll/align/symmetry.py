@@ -223,6 +223,11 @@ def detect(
     if rgb is not None:
         base = _colour_match(make_T(np.eye(3), [0.0015, 0.0015, 0.0]), p, rgb, tree)
     c, U = principal_frame(p, up)
+    # turn about the box's centre, not the centroid: a scan samples its sides unevenly (a foil
+    # roll's shiny body is measured on a third of its pixels), which moves the centroid along
+    # an axis the turned model cannot pull back (a cylinder slides along its own axis)
+    lo, hi = np.percentile((p - c) @ U, [0.5, 99.5], axis=0)
+    c = c + U @ (0.5 * (lo + hi))
     cands: list[Candidate] = []
     found: list[tuple[int, str]] = []  # (axis index, kind)
     for k in range(3):
