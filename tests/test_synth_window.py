@@ -164,6 +164,19 @@ def test_occluders_placed_in_a_window_land_as_on_the_whole_crop(seed: int, limit
     assert np.count_nonzero(cover & sil) <= limit * np.count_nonzero(sil)
 
 
+def test_an_occluder_may_cover_exactly_the_limit() -> None:
+    """"At most max_occlusion": a 5 x 5 occluder over a 40 x 40 object covers 25 of 1600
+    pixels, which a limit of 1/64 admits (exactly representable, so no rounding decides)."""
+    sil = np.ones((40, 40), bool)
+    patch = Patch(np.zeros((5, 5, 3), np.uint8), np.ones((5, 5), bool), np.zeros((5, 5), np.float32))
+    covered = set()
+    for seed in range(10):
+        placed, cover = place_occluders(sil, [patch], np.random.default_rng(seed), 1 / 64, 1)
+        covered.add(int(np.count_nonzero(cover & sil)))
+        assert np.count_nonzero(cover & sil) <= 25
+    assert 25 in covered
+
+
 @settings(max_examples=20, deadline=None)
 @given(st.integers(0, 10_000), st.floats(-np.pi, np.pi), st.sampled_from(["feather", "none"]))
 def test_compose_pose_is_the_whole_crop_composition(seed: int, phi: float, blend: str) -> None:
