@@ -12,7 +12,7 @@ import numpy as np
 
 from enroll.dataset import write_png
 from enroll.synth.occlusion import cut_out, scene_patches
-from enroll.synth.run import _pose_scene
+from enroll.synth.shard_jobs import _pose_scene
 
 
 def _scene(d: Path, seed: int) -> None:

@@ -152,7 +152,7 @@ def test_sample_count_keeps_the_largest_report_per_shard_of_each_object() -> Non
 
 @pytest.mark.parametrize("workers", [1, 2])
 def test_progress_every_few_dozen_samples(root: Path, workers: int) -> None:
-    from enroll.synth.run import PROGRESS_EVERY
+    from enroll.synth.shard_jobs import PROGRESS_EVERY
 
     heard = _Heard()
     synthesize(_config(root, root / f"progress{workers}", shard_size=60, workers=workers), heard)
@@ -175,10 +175,10 @@ def test_split_by_sample(root: Path) -> None:
 def test_interrupted_run_leaves_nothing_unverifiable_and_resume_finishes(
     root: Path, shards: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import enroll.synth.run as run
+    import enroll.synth.shard_jobs as shard_jobs
 
     out = root / "out5"
-    real = run.write_shard
+    real = shard_jobs.write_shard
     calls = []
 
     def dying(job, report=None):
@@ -187,10 +187,10 @@ def test_interrupted_run_leaves_nothing_unverifiable_and_resume_finishes(
             raise KeyboardInterrupt  # killed while writing the second shard
         return real(job, report)
 
-    monkeypatch.setattr(run, "write_shard", dying)
+    monkeypatch.setattr(shard_jobs, "write_shard", dying)
     with pytest.raises(KeyboardInterrupt):
         synthesize(_config(root, out))
-    monkeypatch.setattr(run, "write_shard", real)
+    monkeypatch.setattr(shard_jobs, "write_shard", real)
     d = out / "epsom_salts"
     assert not (d / "manifest.json").exists()
     assert sorted(p.name for p in d.iterdir()) == ["train-00000.h5"]  # no partial file left
