@@ -7,11 +7,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from rigs import capture_small
 
-from enroll.capture.capture import CaptureConfig, capture_object
 from enroll.clouds import write_object_clouds
-from enroll.dataset import ObjectDir, matrix_rows
-from enroll.devices.mock import MockRigConfig, SR300_COLOR_640x480, make_mock_rig
+from enroll.dataset import ObjectDir
 
 _CACHE: dict[str, ObjectDir] = {}
 
@@ -21,21 +20,7 @@ def small_capture(factory: pytest.TempPathFactory, name: str, sequences: int = 3
     T_cam_table (a ChArUco fit needs more pixels than 320x240 give); cached per session."""
     key = f"{name}-{sequences}"
     if key not in _CACHE:
-        root = factory.mktemp(f"align-{name}")
-        rig = make_mock_rig(
-            MockRigConfig(seed=2, object=name, intrinsics=SR300_COLOR_640x480.scaled(320, 240))
-        )
-        with rig:
-            rig.stage.clear()
-            rig.camera.read()
-            T = rig.camera.ground_truth().T_cam_table  # type: ignore[attr-defined]
-            capture_object(
-                rig,
-                CaptureConfig(
-                    object=name, root=root, sequences=sequences, views=8, T_cam_table=matrix_rows(T)
-                ),
-            )
-        obj = ObjectDir(root, name)
+        obj, _, _ = capture_small(factory.mktemp(f"align-{name}"), name, sequences, seed=2)
         write_object_clouds(obj)
         _CACHE[key] = obj
     return _CACHE[key]

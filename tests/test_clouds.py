@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 import pytest
+from rigs import capture_small
 
-from enroll.capture.capture import CaptureConfig, capture_object
 from enroll.clouds import (
     Alignment,
     CloudConfig,
@@ -25,9 +25,9 @@ from enroll.clouds import (
     write_model_cloud,
     write_sequence_cloud,
 )
-from enroll.dataset import ObjectDir, SequenceDir, matrix_rows, write_json
+from enroll.dataset import ObjectDir, SequenceDir, write_json
 from enroll.devices.base import Intrinsics
-from enroll.devices.mock import MockRigConfig, SR300_COLOR_640x480, demo_mesh, make_mock_rig
+from enroll.devices.mock import demo_mesh
 from enroll.errors import EnrollError, StorageError
 from enroll.geometry import T_cam_plate, inv_T, make_T, rot_axis, transform_points
 from enroll.scoring import mesh_scene, surface_distances
@@ -170,28 +170,10 @@ TRUE_T_PLATE_OBJ: dict[int, np.ndarray] = {}
 @pytest.fixture(scope="module")
 def captured(tmp_path_factory: pytest.TempPathFactory) -> tuple[ObjectDir, np.ndarray]:
     """Two sequences of 8 views at 320x240 on the mock rig, captured with the true T_cam_table."""
-    root = tmp_path_factory.mktemp("clouds")
-    rig = make_mock_rig(
-        MockRigConfig(seed=4, object=OBJECT, intrinsics=SR300_COLOR_640x480.scaled(320, 240))
-    )
-    with rig:
-        rig.stage.clear()
-        rig.camera.read()
-        T = rig.camera.ground_truth().T_cam_table  # type: ignore[attr-defined]
-        capture_object(
-            rig,
-            CaptureConfig(
-                object=OBJECT,
-                root=root,
-                sequences=2,
-                views=8,
-                T_cam_table=matrix_rows(T),
-            ),
-        )
-        world = rig.camera.world  # type: ignore[attr-defined]
-        for s in range(2):  # placing is seeded: the pose capture's stage used
-            TRUE_T_PLATE_OBJ[s] = world.T_axis_plate @ world.place_object(s)
-    return ObjectDir(root, OBJECT), T
+    obj, T, world = capture_small(tmp_path_factory.mktemp("clouds"), OBJECT, 2, seed=4)
+    for s in range(2):  # placing is seeded: the pose capture's stage used
+        TRUE_T_PLATE_OBJ[s] = world.T_axis_plate @ world.place_object(s)
+    return obj, T
 
 
 def true_T_plate_obj(seq: SequenceDir) -> np.ndarray:
