@@ -15,7 +15,7 @@ import open3d as o3d
 from enroll.align.evidence import EvidenceConfig, ViewStack, in_plain_sight
 from enroll.align.registration import Prepared, Registration, RegistrationConfig, prepare, register
 from enroll.align.state import AlignmentState, SequenceFit
-from enroll.align.symmetry import Detection, detect
+from enroll.align.symmetry import Detection, Measured, detect
 from enroll.align.views import SequenceData, load_object
 from enroll.clouds import Alignment, write_model_cloud
 from enroll.dataset import ObjectDir
@@ -97,7 +97,7 @@ def propose_symmetry(data: list[SequenceData], state: AlignmentState) -> Detecti
 
 def measured_by_views(
     data: list[SequenceData], state: AlignmentState, config: EvidenceConfig = EvidenceConfig()
-):
+) -> Measured:
     """(M, 3) points in the reference plate frame -> (M,) bool: some view of some sequence
     had the place in plain sight and measured depth there (`evidence.in_plain_sight`)."""
     stacks = [(inv_T(state.T_ref(d.name)), ViewStack(d.views, config)) for d in data]

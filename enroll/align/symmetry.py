@@ -35,9 +35,9 @@ CONTINUOUS_TEST_DEG = (37.0, 97.0, 151.0)
 class DetectConfig:
     """max_residual_m: trimmed point-to-plane residual a turn may leave. max_off_surface: share
     of points it may move farther than OFF_SURFACE_M off the model: a scan's rims and holes
-    leave under 4 % off under the demo objects' true symmetries (where the views tell a hole
-    from the air; without them a shiny foil roll's holes left up to 8 %), while a mug's handle
-    (about 6 % of its surface) must break the turns about its axis."""
+    leave at most 4.7 % off under the demo objects' true symmetries (the foil roll's flip;
+    counted where the views tell a hole from the air: without them its holes left up to 8 %),
+    while a mug's handle (about 6 % of its surface) must break the turns about its axis."""
 
     max_residual_m: float = 0.0008
     max_off_surface: float = 0.05
@@ -59,9 +59,10 @@ class Candidate:
 
 @dataclass(frozen=True)
 class Detection:
-    """What `detect` found. center (3,), axes (3, 3) columns: the model's principal frame
-    (in the frame of the points given), in which `spec` is expressed when `frame` is used as
-    the object frame: `T_in_obj`... see `frame`. candidates: every test, for the panel."""
+    """What `detect` found, in the frame of the points given. center (3,): the middle of the
+    model's box along its principal axes; axes (3, 3) columns: those axes, reordered so that z
+    is the symmetry axis. `spec` is expressed in the frame they make (`T_points_obj`, the
+    proposed object frame). candidates: every test, for the panel."""
 
     center: np.ndarray
     axes: np.ndarray
