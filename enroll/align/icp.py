@@ -55,6 +55,9 @@ def robust_icp(
         k = min(len(dst), max(len(src), 1))
         pick = np.random.default_rng(3).choice(len(dst), k, replace=False)
         dst_s, dst_ns = dst[pick], dst_n[pick]
+    # the reverse pairs' look-up: src's own tree, built once, queried with dst moved into
+    # src's frame (the same distances as moving src, without a tree per iteration)
+    src_tree = cKDTree(src) if symmetric else None
     fitness, rmse = 0.0, np.inf
     for it in range(iters):
         p = transform_points(T, src)
@@ -73,7 +76,9 @@ def robust_icp(
         if point_weight > 0:
             A, r, w = _point_terms(A, r, w, pp, q, thr, point_weight)
         if symmetric:
-            A, r, w = _reverse_terms(A, r, w, p, n_src, dst_s, dst_ns, thr, normal_cos)
+            A, r, w = _reverse_terms(
+                A, r, w, p, n_src, src_tree, inv_T(T), dst_s, dst_ns, thr, normal_cos
+            )
         if plate:
             A, r, w = _plate_terms(A, r, w, p, dst_s, T, thr)
         Aw = A * w[:, None]
@@ -268,13 +273,17 @@ def _reverse_terms(
     w: np.ndarray,
     p: np.ndarray,
     n_p: np.ndarray,
+    src_tree: cKDTree,
+    T_src_dst: np.ndarray,
     dst: np.ndarray,
     dst_n: np.ndarray,
     thr: float,
     normal_cos: float,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Rows pairing each dst point with its nearest moved src point p (N, 3), normals n_p."""
-    d, idx = cKDTree(p).query(dst, distance_upper_bound=thr)
+    """Rows pairing each dst point with its nearest moved src point p (N, 3), normals n_p:
+    found in `src_tree` (of the unmoved src points, p's rows in order) with dst moved by
+    T_src_dst (4, 4), the inverse of the current pose."""
+    d, idx = src_tree.query(transform_points(T_src_dst, dst), distance_upper_bound=thr)
     ok = np.isfinite(d)
     q, pi, ni = dst[ok], p[idx[ok]], n_p[idx[ok]]
     good = np.einsum("ij,ij->i", dst_n[ok], ni) > normal_cos
