@@ -334,7 +334,7 @@ class AlignApp:
         self._sync()
 
     def _detect(self) -> None:
-        det = propose_symmetry(self.data, self.state)
+        det = propose_symmetry(self.data, self.state, self._prepared)
         self.state.set_object_frame(det.T_points_obj)
         self.state.set_symmetry(det.spec)
         lines = [f"proposed: **{det.spec.describe()}** (object frame set to its axes)", ""]

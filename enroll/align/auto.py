@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Mapping
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -55,6 +56,14 @@ def fit_of(r: Registration) -> SequenceFit:
     return SequenceFit(r.best.fitness, r.best.rmse_m, r.margin)
 
 
+def prepare_all(
+    data: list[SequenceData], config: RegistrationConfig = RegistrationConfig(), workers: int = 2
+) -> dict[str, Prepared]:
+    """Every sequence `prepare`d for registration, in `workers` threads: name -> Prepared."""
+    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+        return dict(zip([d.name for d in data], pool.map(lambda d: prepare(d, config), data)))
+
+
 def auto_align(
     data: list[SequenceData],
     state: AlignmentState,
@@ -67,11 +76,9 @@ def auto_align(
     The sequences are prepared and registered in `workers` threads: most of the time goes
     to k-d tree queries and array arithmetic, which release the GIL, and each registration
     is seeded on its own, so the answers do not depend on the scheduling."""
+    if prepared is None:
+        prepared = prepare_all(data, config, workers)
     with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
-        if prepared is None:
-            prepared = dict(
-                zip([d.name for d in data], pool.map(lambda d: prepare(d, config), data))
-            )
         ref = prepared[state.reference]
         others = [d.name for d in data if d.name != state.reference]
         regs = dict(zip(others, pool.map(lambda n: register(prepared[n], ref, config), others)))
@@ -81,26 +88,41 @@ def auto_align(
     return regs
 
 
-def propose_symmetry(data: list[SequenceData], state: AlignmentState) -> Detection:
+def propose_symmetry(
+    data: list[SequenceData],
+    state: AlignmentState,
+    prepared: Mapping[str, Prepared] | None = None,
+) -> Detection:
     """Detect the merged model's symmetries (in the reference plate frame); the detection's
     frame is the proposed object frame (z along the symmetry axis, or the principal axis
-    nearest the plate's up)."""
+    nearest the plate's up). prepared: sequences already prepared for registration, whose
+    view stacks the views' say reuses."""
     m = merged_model(data, state)
     return detect(
         np.asarray(m.points),
         np.asarray(m.normals),
         up=np.array([0.0, 0.0, 1.0]),
         colors=np.asarray(m.colors) if m.has_colors() else None,
-        measured=measured_by_views(data, state),
+        measured=measured_by_views(data, state, prepared),
     )
 
 
 def measured_by_views(
-    data: list[SequenceData], state: AlignmentState, config: EvidenceConfig = EvidenceConfig()
+    data: list[SequenceData],
+    state: AlignmentState,
+    prepared: Mapping[str, Prepared] | None = None,
+    config: EvidenceConfig = EvidenceConfig(),
 ) -> Measured:
     """(M, 3) points in the reference plate frame -> (M,) bool: some view of some sequence
-    had the place in plain sight and measured depth there (`evidence.in_plain_sight`)."""
-    stacks = [(inv_T(state.T_ref(d.name)), ViewStack(d.views, config)) for d in data]
+    had the place in plain sight and measured depth there (`evidence.in_plain_sight`). The
+    view stacks of `prepared` sequences are reused; the others are built."""
+    prepared = prepared or {}
+
+    def stack_of(d: SequenceData) -> ViewStack:
+        p = prepared.get(d.name)
+        return p.stack if p is not None else ViewStack(d.views, config)
+
+    stacks = [(inv_T(state.T_ref(d.name)), stack_of(d)) for d in data]
 
     def measured(points_ref: np.ndarray) -> np.ndarray:
         out = np.zeros(len(points_ref), bool)
@@ -145,9 +167,10 @@ def run_auto(
     state = AlignmentState([d.name for d in data], data[0].name, obj.path)
     state.autosave_enabled = False  # one write at the end
     t1, c1 = time.perf_counter(), time.process_time()
-    regs = auto_align(data, state, config=config)
+    prepared = prepare_all(data, config)
+    regs = auto_align(data, state, prepared, config)
     t_reg, c_reg = time.perf_counter() - t1, time.process_time() - c1
-    det = propose_symmetry(data, state)
+    det = propose_symmetry(data, state, prepared)
     state.set_object_frame(det.T_points_obj)
     state.set_symmetry(spec if spec is not None else det.spec)
     # the margin that matters: to the best answer the symmetry does not make the same
@@ -181,6 +204,7 @@ __all__ = [
     "auto_align",
     "center_frame",
     "merged_model",
+    "prepare_all",
     "propose_symmetry",
     "run_auto",
     "transform_points",
