@@ -165,10 +165,12 @@ def test_occluders_placed_in_a_window_land_as_on_the_whole_crop(seed: int, limit
 
 
 def test_an_occluder_may_cover_exactly_the_limit() -> None:
-    """"At most max_occlusion": a 5 x 5 occluder over a 40 x 40 object covers 25 of 1600
+    """ "At most max_occlusion": a 5 x 5 occluder over a 40 x 40 object covers 25 of 1600
     pixels, which a limit of 1/64 admits (exactly representable, so no rounding decides)."""
     sil = np.ones((40, 40), bool)
-    patch = Patch(np.zeros((5, 5, 3), np.uint8), np.ones((5, 5), bool), np.zeros((5, 5), np.float32))
+    patch = Patch(
+        np.zeros((5, 5, 3), np.uint8), np.ones((5, 5), bool), np.zeros((5, 5), np.float32)
+    )
     covered = set()
     for seed in range(10):
         placed, cover = place_occluders(sil, [patch], np.random.default_rng(seed), 1 / 64, 1)
