@@ -177,23 +177,38 @@ def test_evidence_does_not_contradict_a_thin_part_a_pixel_off_its_depth() -> Non
     assert evidence(_on_column(K, 24, 0.48, rows), stack).violate == 1.0
 
 
-def test_in_plain_sight_only_where_a_view_measured_the_place() -> None:
-    """A surface at a point would have been measured where a view measured depth at its pixel
-    no nearer than the point; a pixel without depth (a shiny part), or a point behind what the
-    view measured, says nothing."""
-    from enroll.align.evidence import in_plain_sight
+def test_refuted_where_most_views_saw_through_or_outside_the_mask() -> None:
+    """The views refute a surface at a point where more than `violate_frac` of the views whose
+    image it falls in saw through it or saw it outside the mask; a pixel without depth (a
+    shiny part) or a point behind what a view measured says nothing, and one view of several
+    seeing the background (a curved surface's limb, a pixel off) is outvoted."""
+    from enroll.align.evidence import refuted
     from enroll.align.views import ViewData
 
     K, T = _looking_down(0.5)
     depth = np.full((40, 40), 0.5, np.float32)  # the plate
     depth[:, 20] = 0.48  # a bar 20 mm high
     depth[:, 22] = 0.0  # no depth
-    stack = ViewStack((ViewData(K, T, np.zeros((40, 40), bool), depth),), EvidenceConfig())
+    mask = np.zeros((40, 40), bool)
+    mask[:, 18:25] = True  # the bar and a shiny rim beside it
+    one = ViewStack((ViewData(K, T, mask, depth),), EvidenceConfig())
     rows = range(10, 30)
-    assert in_plain_sight(_on_column(K, 24, 0.47, rows), stack).all()  # in the air over the plate
-    assert in_plain_sight(_on_column(K, 20, 0.479, rows), stack).all()  # on the bar
-    assert not in_plain_sight(_on_column(K, 20, 0.49, rows), stack).any()  # inside the bar
-    assert not in_plain_sight(_on_column(K, 22, 0.47, rows), stack).any()  # no depth there
+
+    def refutes(col: int, z: float, stacks: list[ViewStack]) -> np.ndarray:
+        p = _on_column(K, col, z, rows)
+        return refuted([(p, s) for s in stacks])
+
+    assert refutes(24, 0.47, [one]).all()  # in the air over the plate, seen through
+    assert refutes(32, 0.495, [one]).all()  # outside the mask, though not seen through
+    assert not refutes(20, 0.479, [one]).any()  # on the bar
+    assert not refutes(20, 0.49, [one]).any()  # inside the bar, behind what was measured
+    assert not refutes(22, 0.47, [one]).any()  # no depth there
+    # a second sequence's three views saw a surface there: one view of four is outvoted
+    # (violate_frac 0.3), two of five are not
+    flat = np.full((40, 40), 0.47, np.float32)
+    other = ViewStack((ViewData(K, T, mask, flat),) * 3, EvidenceConfig())
+    assert not refutes(24, 0.47, [one, other]).any()
+    assert refutes(24, 0.47, [one, one, other]).all()
 
 
 def test_point_rows_hold_a_flat_object_in_its_plane() -> None:
@@ -375,6 +390,7 @@ def _prepared_from(points: np.ndarray, normals: np.ndarray, plate_z: float):
     every pose that keeps the points over the plate)."""
     from scipy.spatial import cKDTree
 
+    from enroll.align.grid import NearestGrid
     from enroll.align.registration import Prepared, _chroma
     from enroll.align.views import ViewData
 
@@ -384,7 +400,8 @@ def _prepared_from(points: np.ndarray, normals: np.ndarray, plate_z: float):
     tree = cKDTree(points)
     return Prepared(
         points, normals, points, normals, None, points.mean(0), np.eye(3), points, grey,
-        grey, ViewStack((view,), EvidenceConfig()), tree, tree, plate_z,
+        grey, ViewStack((view,), EvidenceConfig()), tree, tree, NearestGrid(points, 0.002, 0.016),
+        plate_z,
     )  # fmt: skip
 
 

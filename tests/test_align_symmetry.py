@@ -127,7 +127,7 @@ def test_a_hole_the_views_did_not_measure_keeps_a_cylinders_axis() -> None:
     keep = ~in_hole(p)
     p, n = p[keep], n[keep]
     assert detect(p, n).spec.axis() is None  # the hole breaks the turns
-    det = detect(p, n, measured=lambda q: ~in_hole(q))
+    det = detect(p, n, refuted=lambda q: ~in_hole(q))
     assert det.spec.axis() is not None
     assert abs(abs(det.axes[:, 2] @ [0.0, 0.0, 1.0]) - 1.0) < 0.01
     # the mug: its handle turned lands where the views measured the plate behind it
@@ -137,7 +137,24 @@ def test_a_hole_the_views_did_not_measure_keeps_a_cylinders_axis() -> None:
     handle.apply_translation([0.049, 0, 0])
     p, n = _sampled(trimesh.util.concatenate([cyl, handle]))
     p = p + np.random.default_rng(1).normal(0, 0.0004, p.shape)
-    assert detect(p, n, measured=lambda q: np.ones(len(q), bool)).spec.axis() is None
+    assert detect(p, n, refuted=lambda q: np.ones(len(q), bool)).spec.axis() is None
+
+
+def test_with_the_views_a_small_part_where_they_saw_nothing_breaks_the_turns() -> None:
+    """A knob on a cylinder's side (3 % of the surface): without the views, the share of points
+    a turn moves off the model must allow for a scan's holes (`max_off_surface`), and the knob
+    passes for one; where the views refute a surface at the knob's turned places, a far smaller
+    share (`max_refuted`) breaks the turns about the axis, and the half-turn about the knob's
+    own direction is what is left."""
+    cyl = trimesh.creation.cylinder(radius=0.04, height=0.10, sections=128)
+    knob = trimesh.creation.icosphere(subdivisions=3, radius=0.008)
+    knob.apply_translation([0.04, 0.0, 0.0])
+    p, n = _sampled(trimesh.util.concatenate([cyl, knob]))
+    p = p + np.random.default_rng(1).normal(0, 0.0004, p.shape)
+    assert detect(p, n).spec.axis() is not None
+    det = detect(p, n, refuted=lambda q: np.ones(len(q), bool))
+    assert det.spec.axis() is None and len(det.spec.discrete) == 1
+    assert abs(abs(det.axes[:, 2] @ [1.0, 0.0, 0.0]) - 1.0) < 0.05  # the knob's direction
 
 
 @pytest.mark.parametrize("turn", [0.5, 1.3, 2.2])

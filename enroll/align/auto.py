@@ -13,10 +13,10 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
-from enroll.align.evidence import EvidenceConfig, ViewStack, in_plain_sight
+from enroll.align.evidence import EvidenceConfig, ViewStack, refuted
 from enroll.align.registration import Prepared, Registration, RegistrationConfig, prepare, register
 from enroll.align.state import AlignmentState, SequenceFit
-from enroll.align.symmetry import Detection, Measured, detect
+from enroll.align.symmetry import Detection, Refuted, detect
 from enroll.align.views import SequenceData, load_object
 from enroll.clouds import Alignment, write_model_cloud
 from enroll.dataset import ObjectDir
@@ -103,19 +103,19 @@ def propose_symmetry(
         np.asarray(m.normals),
         up=np.array([0.0, 0.0, 1.0]),
         colors=np.asarray(m.colors) if m.has_colors() else None,
-        measured=measured_by_views(data, state, prepared),
+        refuted=refuted_by_views(data, state, prepared),
     )
 
 
-def measured_by_views(
+def refuted_by_views(
     data: list[SequenceData],
     state: AlignmentState,
     prepared: Mapping[str, Prepared] | None = None,
     config: EvidenceConfig = EvidenceConfig(),
-) -> Measured:
-    """(M, 3) points in the reference plate frame -> (M,) bool: some view of some sequence
-    had the place in plain sight and measured depth there (`evidence.in_plain_sight`). The
-    view stacks of `prepared` sequences are reused; the others are built."""
+) -> Refuted:
+    """(M, 3) points in the reference plate frame -> (M,) bool: the views of all sequences
+    say there is no surface there (`evidence.refuted`). The view stacks of `prepared`
+    sequences are reused; the others are built."""
     prepared = prepared or {}
 
     def stack_of(d: SequenceData) -> ViewStack:
@@ -124,13 +124,10 @@ def measured_by_views(
 
     stacks = [(inv_T(state.T_ref(d.name)), stack_of(d)) for d in data]
 
-    def measured(points_ref: np.ndarray) -> np.ndarray:
-        out = np.zeros(len(points_ref), bool)
-        for T_s_ref, stack in stacks:
-            out |= in_plain_sight(transform_points(T_s_ref, points_ref), stack, config)
-        return out
+    def views_refute(points_ref: np.ndarray) -> np.ndarray:
+        return refuted([(transform_points(T, points_ref), s) for T, s in stacks], config)
 
-    return measured
+    return views_refute
 
 
 def center_frame(data: list[SequenceData], state: AlignmentState, axes: np.ndarray) -> np.ndarray:

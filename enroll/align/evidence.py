@@ -10,6 +10,7 @@ half-shell onto the other from the truth; `hidden` can: the truth closes the mod
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -100,13 +101,12 @@ def _project(
     return inside, flat, z
 
 
-def evidence(
-    points_plate: np.ndarray, stack: ViewStack, config: EvidenceConfig = EvidenceConfig()
-) -> Evidence:
-    """Classify (N, 3) points given in the plate frame of the sequence whose views `stack` holds."""
-    n = len(points_plate)
-    if n == 0:
-        return Evidence(0.0, 0.0, 1.0, 0)
+def _votes(
+    points_plate: np.ndarray, stack: ViewStack, config: EvidenceConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per point of (N, 3) points in the stack's plate frame, over the stack's views: (contra
+    (N,) views contradicting it, seen (N,) views whose image it projects into, on_surface
+    (N,) views that measured a surface at it)."""
     inside, flat, z = _project(points_plate, stack)
     in_mask = stack.mask_flat[flat] & inside
     d = stack.depth_flat[flat]
@@ -115,34 +115,47 @@ def evidence(
     # (nearest depth within the margin, so a thin part's point a pixel off is not refuted by
     # the background beside it); a pixel without depth says nothing, though its neighbours
     # have some. Outside the mask: refuted unless depth_only (masks may miss thin, dark or
-    # shiny parts in some views; the vote over views below absorbs a few such misses).
+    # shiny parts in some views; the vote over views absorbs a few such misses).
     d_near = stack.near_flat[flat]
     in_front = inside & (d > 0) & (z < d_near - config.free_tol_m)
     out_mask = np.zeros_like(in_front) if config.depth_only else inside & ~in_mask
     on_surface = has_d & (np.abs(z - d) <= config.surface_tol_m)
-    contra = (out_mask | in_front).sum(0)
-    seen = inside.sum(0)
+    return (out_mask | in_front).sum(0), inside.sum(0), on_surface.sum(0)
+
+
+def evidence(
+    points_plate: np.ndarray, stack: ViewStack, config: EvidenceConfig = EvidenceConfig()
+) -> Evidence:
+    """Classify (N, 3) points given in the plate frame of the sequence whose views `stack` holds."""
+    n = len(points_plate)
+    if n == 0:
+        return Evidence(0.0, 0.0, 1.0, 0)
+    contra, seen, on_surface = _votes(points_plate, stack, config)
     under = points_plate[:, 2] < -config.plate_tol_m
     # every view saw the whole object: a point no view sees is not on it
     violate = under | (seen == 0) | (contra > config.violate_frac * np.maximum(seen, 1))
-    agree = ~violate & (on_surface.sum(0) > 0)
+    agree = ~violate & (on_surface > 0)
     hidden = ~violate & ~agree
     return Evidence(float(agree.mean()), float(hidden.mean()), float(violate.mean()), int(n))
 
 
-def in_plain_sight(
-    points_plate: np.ndarray, stack: ViewStack, config: EvidenceConfig = EvidenceConfig()
+def refuted(
+    points: Sequence[tuple[np.ndarray, ViewStack]], config: EvidenceConfig = EvidenceConfig()
 ) -> np.ndarray:
-    """(N,) bool: points (N, 3) in the stack's plate frame that some view had in plain sight:
-    it measured depth at the point's pixel, and not nearer than the point (by more than
-    `surface_tol_m`: nothing in front hid it). A surface there would have been measured.
-    Where every view measured nothing (a shiny part, a hole in the scan) or saw something in
-    front of the point, the views cannot tell whether a surface is there."""
-    if len(points_plate) == 0:
-        return np.zeros(0, bool)
-    inside, flat, z = _project(points_plate, stack)
-    # no depth (0) fails the test for any point in front of the camera
-    return np.any(inside & (z <= stack.depth_flat[flat] + config.surface_tol_m), axis=0)
+    """(N,) bool: where the views of several sequences say there is no surface. The same N
+    points come in each sequence's plate frame with its stack, [(points (N, 3), stack), ...];
+    a point is refuted when more than `violate_frac` of all the views whose image it falls in
+    saw through it or saw it outside the object's mask (`evidence`'s vote, over every view).
+
+    A pixel without depth (a shiny part, a hole in the scan) says nothing, and nor does one
+    view alone: a point on a curved surface a pixel past its limb sees the background in a
+    view or two of sixty, which is no proof of free space."""
+    contra: np.ndarray | int = 0
+    seen: np.ndarray | int = 0
+    for p, stack in points:
+        c, s, _ = _votes(p, stack, config)
+        contra, seen = contra + c, seen + s
+    return np.asarray(contra > config.violate_frac * np.maximum(seen, 1), bool)
 
 
 def pair_evidence(

@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from enroll.align.grid import NearestLookup
 from enroll.geometry import inv_T, make_T, rot_axis, transform_points
 
 
@@ -103,7 +104,7 @@ def robust_icp(
 def batch_icp(
     src: np.ndarray,
     src_n: np.ndarray,
-    dst_tree: cKDTree,
+    dst_tree: NearestLookup,
     dst: np.ndarray,
     dst_n: np.ndarray,
     T_init: np.ndarray,

@@ -26,6 +26,7 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 
 from enroll.align.evidence import EvidenceConfig, ViewStack, pair_evidence
+from enroll.align.grid import NearestGrid
 from enroll.align.icp import batch_icp, robust_icp, small_rot, tukey
 from enroll.align.views import SequenceData, ViewData
 from enroll.clouds import backproject
@@ -70,6 +71,7 @@ class RegistrationConfig:
     icp_normal_cos: float = 0.5
     icp_point_weight: float = 0.1  # the hypotheses' short ICP only (see robust_icp)
     score_points: int = 1000
+    grid_cell_m: float = 0.0015
     colour_tol: float = 0.05
     distinct_deg: float = 10.0
     distinct_m: float = 0.01
@@ -151,6 +153,7 @@ class Prepared:
     stack: ViewStack
     tree_coarse: cKDTree
     tree_fine: cKDTree
+    grid_coarse: NearestGrid
     plate_z: float = 0.0
 
 
@@ -188,6 +191,8 @@ def prepare(seq: SequenceData, config: RegistrationConfig = RegistrationConfig()
         ViewStack(seq.views, config.evidence),
         cKDTree(cp),
         cKDTree(fine_p),
+        # the hypotheses' short ICP looks up the coarse cloud this far out at most
+        NearestGrid(cp, config.grid_cell_m, 2 * config.icp_max_dist_m),
         plate_level(seq.views, center),
     )
 
@@ -676,7 +681,7 @@ def register(
     Ts, fits, rmses = batch_icp(
         a.coarse[sub],
         a.coarse_n[sub],
-        b.tree_coarse,
+        b.grid_coarse if config.grid_cell_m > 0 else b.tree_coarse,
         b.coarse,
         b.coarse_n,
         np.stack([T for _, T in starts]),

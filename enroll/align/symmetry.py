@@ -8,9 +8,11 @@ registering the model turned 180° about it onto itself. A candidate passes when
 model lies on the model (trimmed point-to-plane residual within `max_residual_m`, hardly any
 point off the surface) and keeps its print (chromaticity matches where the points land).
 
-With the views (`measured`), a turned point that lands off the model counts only where a view
-had that place in plain sight and measured something else: a scan's holes (a shiny foil roll
-measured on a third of its pixels) are unmeasured, a handle turned into the air is not.
+With the views (`refuted`), a turned point that lands off the model counts only where the
+views say there is nothing (they saw through the place, or it lies outside the object's
+masks, by the same vote over views that scores a registration): a scan's holes (a shiny foil
+roll measured on a third of its pixels) and a curved surface's limb, where a view or two of
+sixty see the background a pixel past the edge, do not; a handle turned into the air does.
 """
 
 from __future__ import annotations
@@ -34,13 +36,24 @@ CONTINUOUS_TEST_DEG = (37.0, 97.0, 151.0)
 @dataclass(frozen=True)
 class DetectConfig:
     """max_residual_m: trimmed point-to-plane residual a turn may leave. max_off_surface: share
-    of points it may move farther than OFF_SURFACE_M off the model: a scan's rims and holes
-    leave at most 4.7 % off under the demo objects' true symmetries (the foil roll's flip;
-    counted where the views tell a hole from the air: without them its holes left up to 8 %),
-    while a mug's handle (about 6 % of its surface) must break the turns about its axis."""
+    of points it may move farther than OFF_SURFACE_M off the model, without the views: a
+    scan's rims and holes leave some off under a true symmetry, while a mug's handle (about
+    6 % of its surface) must break the turns about its axis. max_refuted: the same share,
+    with the views, of points that land off the model where the views refute a surface.
+
+    Measured on this project's mock captures (3 sequences x 20 views of the 7 demo objects
+    and of 14 meshes not designed here): under true symmetries the off share reached 7.8 %
+    (the foil roll: its shiny scan has holes, and a few views of sixty see the background a
+    pixel past its limb) and 25 % (a sphere), the refuted share 0.6 % (a domino); a lumpy
+    mesh's near-symmetry (a half-turn moving its surface 5.5 mm at the 90th percentile) left
+    7.6 % off and 1.8 % refuted. The views cannot refute what lies within their masks' slack
+    (`EvidenceConfig.mask_margin_px`) and under `free_tol_m`: a 1 cm plate whose outline a
+    half-turn moves 3-6 mm passes (0.3 % refuted, 8.9 % off).
+    """
 
     max_residual_m: float = 0.0008
     max_off_surface: float = 0.05
+    max_refuted: float = 0.01
     refine_iters: int = 20
     colour_keep: float = 0.8
     points: int = 3000
@@ -75,25 +88,25 @@ class Detection:
         return make_T(self.axes, self.center)
 
 
-Measured = Callable[[np.ndarray], np.ndarray]
+Refuted = Callable[[np.ndarray], np.ndarray]
 
 
 class _Model:
     """The whole model as the target: a k-d tree with its points, normals and colours, and
-    what the views measured (`detect`'s `measured`, or None)."""
+    where the views say there is nothing (`detect`'s `refuted`, or None)."""
 
     def __init__(
         self,
         points: np.ndarray,
         normals: np.ndarray,
         colors: np.ndarray | None,
-        measured: Measured | None = None,
+        refuted: Refuted | None = None,
     ) -> None:
         self.tree = cKDTree(points)
         self.points = points
         self.normals = normals
         self.colors = colors
-        self.measured = measured
+        self.refuted = refuted
 
 
 def _colour_match(T: np.ndarray, p: np.ndarray, rgb: np.ndarray, model: _Model) -> float:
@@ -117,15 +130,15 @@ def _residual(T: np.ndarray, p: np.ndarray, model: _Model) -> tuple[float, float
     of a third of a voxel; trimmed, as a scan's rim and holes are not symmetric. But a turn
     can move points off the surface within its plane (a square's corner turned 37° past the
     edge stays in the top face's plane): the share of points farther than OFF_SURFACE_M from
-    any model point catches that (with the views, only where they measured that place).
+    any model point catches that (with the views, only where they refute a surface).
     """
     q = transform_points(T, p)
     d_pp, idx = model.tree.query(q)
     d = np.abs(np.einsum("ij,ij->i", q - model.points[idx], model.normals[idx]))
     d = np.sort(d)[: int(0.9 * len(d))]
     off = d_pp > OFF_SURFACE_M
-    if model.measured is not None and off.any():
-        off[off] = model.measured(q[off])
+    if model.refuted is not None and off.any():
+        off[off] = model.refuted(q[off])
     return float(d.mean()), float(np.mean(off))
 
 
@@ -141,7 +154,8 @@ def _test(
     """(residual m, passed) of the model turned by `turn` (3, 3) about the point c (3,)."""
     T0 = make_T(turn, c - turn @ c)
     r, off = _residual(T0, p, tree)
-    ok = r <= config.max_residual_m and off <= config.max_off_surface
+    limit = config.max_off_surface if tree.refuted is None else config.max_refuted
+    ok = r <= config.max_residual_m and off <= limit
     if ok and rgb is not None and tree.colors is not None:
         ok = _colour_match(T0, p, rgb, tree) >= config.colour_keep * base
     return r, bool(ok)
@@ -205,11 +219,11 @@ def detect(
     config: DetectConfig = DetectConfig(),
     up: np.ndarray | None = None,
     colors: np.ndarray | None = None,
-    measured: Measured | None = None,
+    refuted: Refuted | None = None,
 ) -> Detection:
-    """Symmetries of a merged model (N, 3) points with outward normals (N, 3). measured: the
-    views' say, (M, 3) points (the model's frame) -> (M,) bool, True where some view had the
-    place in plain sight and measured depth there (`evidence.in_plain_sight`).
+    """Symmetries of a merged model (N, 3) points with outward normals (N, 3). refuted: the
+    views' say, (M, 3) points (the model's frame) -> (M,) bool, True where the views say there
+    is no surface (`evidence.refuted`).
 
     The returned frame has z along the symmetry axis found (continuous first, then the highest
     order); without one, z is the principal axis nearest `up` (the reference plate's z).
@@ -217,7 +231,7 @@ def detect(
     rng = np.random.default_rng(0)
     pick = rng.choice(len(points), min(config.points, len(points)), replace=False)
     p, n = points[pick], normals[pick]
-    tree = _Model(points, normals, colors, measured)
+    tree = _Model(points, normals, colors, refuted)
     rgb = None if colors is None else colors[pick]
     # the colour match of the model with itself one voxel off: what a true symmetry keeps
     base = 1.0
