@@ -244,6 +244,35 @@ def test_feather_in_a_window_with_the_margin_is_the_whole_image_feather(
 
 
 @settings(max_examples=60, deadline=None)
+@given(st.integers(0, 10_000), st.sampled_from([0.5, 1.0, 1.7, 3.0]), st.integers(0, 3))
+def test_feather_in_a_tight_window_padded_is_the_whole_image_feather(
+    seed: int, sigma: float, margin: int
+) -> None:
+    """compose_pose's window keeps a pixel around the silhouette, not the blur's reach: the
+    blur is padded with the zeros beyond it (`pad_for`), up to the image's edge, where the
+    whole image's border reflects (silhouettes touching and near every edge are drawn)."""
+    from enroll.synth.blend import pad_for
+
+    rng = np.random.default_rng(seed)
+    H, W = 60, 70
+    sil = np.zeros((H, W), bool)
+    for _ in range(2):
+        x, y = rng.integers(-5, W - 2), rng.integers(-5, H - 2)
+        sil[max(y, 0) : y + rng.integers(3, 30), max(x, 0) : x + rng.integers(3, 30)] = True
+    cut = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
+    under = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
+    whole = blend_cutout(cut, sil, under, "feather", sigma)
+    rows, cols = np.flatnonzero(sil.any(1)), np.flatnonzero(sil.any(0))
+    y0, y1 = max(rows[0] - margin, 0), min(rows[-1] + 1 + margin, H)
+    x0, x1 = max(cols[0] - margin, 0), min(cols[-1] + 1 + margin, W)
+    w = (slice(y0, y1), slice(x0, x1))
+    part = under.copy()
+    pad = pad_for((x0, y0, x1, y1), W, H, sigma)
+    blend_cutout(cut[w], sil[w], part[w], "feather", sigma, out=part[w], pad=pad)
+    assert np.array_equal(part, whole)
+
+
+@settings(max_examples=60, deadline=None)
 @given(st.integers(0, 10_000), st.floats(0.2, 4.0), st.integers(3, 200), st.integers(3, 200))
 def test_feather_blur_of_the_mask_bytes_is_opencvs_float_blur(
     seed: int, sigma: float, h: int, w: int
@@ -283,3 +312,49 @@ def test_window_of_the_hull_holds_the_whole_warp_inside_the_boxs(
     bx0, by0, bx1, by1 = warped_box(src.box, H, S, S, 0)
     if x0 < x1:
         assert bx0 <= x0 and by0 <= y0 and x1 <= bx1 and y1 <= by1
+
+
+@settings(max_examples=15, deadline=None)
+@given(
+    st.integers(0, 10_000),
+    st.floats(-np.pi, np.pi),
+    st.integers(-40, 40),
+    st.sampled_from([1.0, 2.5]),
+)
+def test_compose_pose_feathers_its_window_as_the_whole_crop(
+    seed: int, phi: float, shift: int, sigma: float
+) -> None:
+    """The same warped window, pasted and feathered over the whole crop (the blur seeing the
+    crop's own zeros and edges), is the sample's rgb to the byte: the window's padding is the
+    crop's (objects moved towards and over the crop's edges too)."""
+    from enroll.synth.compositor import PoseConfig, compose_pose
+    from enroll.synth.crop import crop_origin, red_encode
+    from enroll.synth.inplane import inv_intrinsics, warped_reach
+    from enroll.synth.labels import NONE
+
+    color, depth, mask, t = _view(seed)
+    t = t + np.array([shift, -shift, 0]) * (t[2] / 615.0)  # the origin off the view's object
+    T = np.eye(4)
+    T[:3, 3] = t
+    cfg = PoseConfig(crop=S, max_occluders=0, jitter_px=8.0, feather_px=sigma)
+    rng = np.random.default_rng(seed)
+    bg = rng.integers(0, 256, (S, S, 3), dtype=np.uint8)
+    bg_d = rng.integers(500, 3000, (S, S), dtype=np.uint16)
+    src = WarpSource.of(color, depth, mask)
+    s = compose_pose(
+        src, K, 0.001, T, phi, bg.copy(), bg_d.copy(), [], NONE, cfg, np.random.default_rng(seed)
+    )
+    R = ray_rotation(t, phi)
+    jit = np.random.default_rng(seed).uniform(-8.0, 8.0, 2)
+    Kc = crop_intrinsics(K, *crop_origin(project(K, R @ t)[0], jit, S))
+    x0, y0, x1, y1 = warped_reach(src.reach, Kc @ R @ inv_intrinsics(K), S, S, 1)
+    c_full = np.zeros((S, S, 3), np.uint8)
+    sil = np.zeros((S, S), bool)
+    if x0 < x1:
+        c, _, a = warp_window(src, K, R, Kc, (x0, y0, x1, y1))
+        c_full[y0:y1, x0:x1], sil[y0:y1, x0:x1] = c, a >= 128
+    want = red_encode(
+        blend_cutout(c_full, sil, bg, "feather", cfg.feather_px), sil, 0.6, (255, 0, 0)
+    )
+    assert np.array_equal(s.mask.astype(bool), sil)
+    assert np.array_equal(s.rgb, want)

@@ -15,6 +15,7 @@ def blend_cutout(
     blend: str,
     feather_px: float,
     out: np.ndarray | None = None,
+    pad: tuple[int, int, int, int] = (0, 0, 0, 0),
 ) -> np.ndarray:
     """The (H, W, 3) uint8 `cutout` over the (H, W, 3) uint8 `under`, where `silhouette` (H, W)
     bool is set; into `out` (which may be `under` itself), else a new array.
@@ -24,10 +25,21 @@ def blend_cutout(
     anything else, or feather_px 0, pastes hard. The feather's weight of the cut-out is
     alpha = min(2 · blur(silhouette), 1) inside the silhouette (Gaussian blur, sigma
     feather_px) and 0 outside: only the rim pixels where the blur is under 1/2 mix the two.
+
+    pad (top, bottom, left, right): the silhouette is a window of a larger image whose
+    silhouette is zero around it; the blur sees that many zero rows and columns beyond each
+    edge (the image's own border, reflected, after them). With `pad_for` of the window, the
+    feather is the larger image's; (0, 0, 0, 0) blurs the window as the whole image.
     """
     rim = None
     if blend == "feather" and feather_px > 0:
-        b = _blur(silhouette.view(np.uint8), feather_px)
+        m8 = silhouette.view(np.uint8)
+        top, bottom, left, right = pad
+        if top or bottom or left or right:
+            m8 = cv2.copyMakeBorder(m8, top, bottom, left, right, cv2.BORDER_CONSTANT, value=0)
+        b = _blur(m8, feather_px)
+        if top or bottom or left or right:
+            b = b[top : top + silhouette.shape[0], left : left + silhouette.shape[1]]
         mixed = silhouette & (b < 0.5)
         if cv2.countNonZero(mixed.view(np.uint8)):
             xy = cv2.findNonZero(mixed.view(np.uint8)).reshape(-1, 2)  # few: np.nonzero scans twice
@@ -45,6 +57,21 @@ def blend_cutout(
         mix = cv2.blendLinear(cutout[rim].reshape(-1, 1, 3), under_rim, alpha, 1.0 - alpha)
         out[rim] = mix.reshape(-1, 3)
     return out
+
+
+def feather_radius(sigma: float) -> int:
+    """Pixels each way the feather's blur (sigma) reaches: OpenCV's kernel for float images."""
+    return len(_kernel(sigma)) // 2
+
+
+def pad_for(
+    box: tuple[int, int, int, int], width: int, height: int, sigma: float
+) -> tuple[int, int, int, int]:
+    """`blend_cutout`'s pad for the window box (x0, y0, x1, y1) of a width x height image:
+    the blur's reach, or less where the image's edge comes first."""
+    x0, y0, x1, y1 = box
+    r = feather_radius(sigma)
+    return min(y0, r), min(height - y1, r), min(x0, r), min(width - x1, r)
 
 
 def _blur(mask01: np.ndarray, sigma: float) -> np.ndarray:

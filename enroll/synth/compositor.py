@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 
 from enroll.errors import InvalidInputError
-from enroll.synth.blend import blend_cutout, copy_masked
+from enroll.synth.blend import blend_cutout, copy_masked, pad_for
 from enroll.synth.crop import crop_origin, red_encode, xy_target
 from enroll.synth.inplane import (
     WarpSource,
@@ -117,9 +117,11 @@ def scene_depth_in(depth: np.ndarray | None, scale: float, depth_scale: float) -
 
 
 def window_margin(blend: str, feather_px: float) -> int:
-    """Pixels to keep around the silhouette when blending in a window: the feather's Gaussian
-    (OpenCV's float kernel reaches round(4 sigma) pixels) must see the window's edge no sooner
-    than the whole image's zeros, so its reflected border adds nothing."""
+    """Pixels to keep around the silhouette when blending in a window that the feather's blur
+    sees as the whole image: its Gaussian (OpenCV's float kernel reaches round(4 sigma) pixels)
+    must see the window's edge no sooner than the whole image's zeros, so its reflected border
+    adds nothing. `compose_pose` keeps 1 and pads the blur instead (`blend.pad_for`): the
+    zeros need not be warped, encoded and tested."""
     return int(np.ceil(4 * feather_px)) + 2 if blend == "feather" and feather_px > 0 else 1
 
 
@@ -158,7 +160,8 @@ def compose_pose(
     read (a view of the scene will do).
 
     Only the window of the crop that the object's silhouette can reach is warped and blended
-    (`inplane.warped_box`); outside it a sample is its background and occluders, as a whole-crop
+    (`inplane.warped_reach`, a pixel more; the feather's blur sees the zeros beyond it,
+    `blend.pad_for`); outside it a sample is its background and occluders, as a whole-crop
     warp would make it (nothing of the source shows outside its mask).
     """
     S = config.crop
@@ -169,8 +172,7 @@ def compose_pose(
     p = project(K, t_obj)[0]
     x0, y0 = crop_origin(p, rng.uniform(-config.jitter_px, config.jitter_px, 2), S)
     Kc = crop_intrinsics(K, x0, y0)
-    margin = window_margin(config.blend, config.feather_px)
-    win = warped_reach(src.reach, Kc @ R @ inv_intrinsics(K), S, S, margin)  # H = K_c R K⁻¹
+    win = warped_reach(src.reach, Kc @ R @ inv_intrinsics(K), S, S, 1)  # H = K_c R K⁻¹
     wx0, wy0, wx1, wy1 = win
     rgb, out_d = bg_rgb, bg_depth
     if out is not None:
@@ -180,7 +182,8 @@ def compose_pose(
         c, d, a = warp_window(src, K, R, Kc, win)
         sil_w = a >= 128
         under = rgb[wy0:wy1, wx0:wx1]
-        blend_cutout(c, sil_w, under, config.blend, config.feather_px, out=under)
+        pad = pad_for(win, S, S, config.feather_px) if config.blend == "feather" else (0,) * 4
+        blend_cutout(c, sil_w, under, config.blend, config.feather_px, out=under, pad=pad)
         copy_masked(d, sil_w, out_d[wy0:wy1, wx0:wx1])
     else:  # the object is wholly outside the crop
         sil_w = np.zeros((0, 0), bool)
