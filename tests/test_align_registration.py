@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+import trimesh
 from test_align_capture import epsom  # noqa: F401  (the session's capture)
 
 from enroll.align.auto import run_auto
@@ -318,6 +319,42 @@ def test_batch_icp_is_robust_icp_for_every_start() -> None:
         assert fb[k] == pytest.approx(f) and (rb[k] == pytest.approx(r) or np.isinf(r))
     assert fb[3] == 0.0  # 30 cm away: nothing pairs, the pose stays where it started
     np.testing.assert_allclose(Tb[3], starts[3])
+
+
+def test_icp_stops_once_converged(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Started 3 mm and 3° off, the ICP of two samplings of one surface takes the steps it
+    needs and stops when they shrink under `CONVERGED` with its threshold settled, not after
+    every iteration it is allowed (its threshold never reaches the floor: 3 rmse above it),
+    and lands where running them all does, to within a tenth of a millimetre."""
+    from scipy.spatial import cKDTree
+
+    import enroll.align.icp as icp
+
+    box = trimesh.creation.box([0.06, 0.04, 0.03])
+    post = trimesh.creation.cylinder(radius=0.012, height=0.03)
+    post.apply_translation([0.02, 0.01, 0.03])  # off centre: no symmetry
+    mesh = trimesh.util.concatenate([box, post])
+
+    def sample(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+        p, f = trimesh.sample.sample_surface_even(mesh, n, seed=seed)
+        noise = np.random.default_rng(seed).normal(0.0, 0.0003, (len(p), 3))
+        return np.asarray(p) + noise, mesh.face_normals[f]
+
+    (dst, dst_n), (src, src_n) = sample(3000, 1), sample(1500, 2)
+    start = make_T(rot_axis([1, 2, 0], np.radians(3.0)), [0.003, 0.0, 0.001])
+    args = (src, src_n, cKDTree(dst), dst, dst_n, start, 60, 0.008, 0.002, 0.5)
+    steps: list[np.ndarray] = []
+    real = icp.small_rot
+    monkeypatch.setattr(icp, "small_rot", lambda w: steps.append(w) or real(w))
+    T, _, _ = icp.robust_icp(*args, symmetric=True)
+    assert len(steps) < 30
+    monkeypatch.setattr(icp, "CONVERGED", 0.0)
+    steps.clear()
+    T_all, _, _ = icp.robust_icp(*args, symmetric=True)
+    assert len(steps) == 60
+    D = T @ np.linalg.inv(T_all)
+    assert np.linalg.norm(D[:3, 3]) < 1e-4
+    assert np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1, 1))) < 0.01
 
 
 def test_ransac_recovers_a_known_motion_the_same_way_every_time(epsom: ObjectDir) -> None:  # noqa: F811

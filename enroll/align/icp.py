@@ -14,6 +14,13 @@ from scipy.spatial import cKDTree
 from enroll.align.grid import NearestLookup
 from enroll.geometry import inv_T, make_T, rot_axis, transform_points
 
+# A step shorter than this (radians and metres together: 0.1 mm, 0.006°, a tenth of the depth
+# noise), with the distance threshold settled (shrinking by less than as much), ends the ICP.
+# Converged, the robust weights keep it stepping a micrometre and a thousandth of a degree
+# each iteration: on the demo objects the fine ICP ran all 20 iterations, the last 8 moving
+# it 0.01 mm and 0.01° in all. (The threshold never reaches its floor, 3 rmse above it.)
+CONVERGED = 1e-4
+
 
 def robust_icp(
     src: np.ndarray,
@@ -93,11 +100,11 @@ def robust_icp(
         T = dT @ T
         fitness = len(pp) / len(src)
         rmse = float(np.sqrt(np.mean(r[: len(pp)] ** 2)))  # the plane rows come first
-        if np.linalg.norm(x) < 1e-6:
-            if thr <= min_dist:
-                break
         # shrink towards the noise level as it converges
-        thr = max(min_dist, min(thr, 3.0 * rmse + min_dist))
+        shrunk = max(min_dist, min(thr, 3.0 * rmse + min_dist))
+        if np.linalg.norm(x) < CONVERGED and thr - shrunk < CONVERGED:
+            break
+        thr = shrunk
     return T, fitness, rmse
 
 
@@ -182,9 +189,10 @@ def batch_icp(
         rm = np.sqrt((r**2 * ok).sum(1) / np.maximum(n_ok, 1))
         fitness[h] = np.where(stop, fitness[h], fit_h)
         rmse[h] = np.where(stop, rmse[h], rm)
-        done = stop | ((np.linalg.norm(x, axis=1) < 1e-6) & (th <= min_dist))
+        shrunk = np.maximum(min_dist, np.minimum(th, 3.0 * rm + min_dist))
+        done = stop | ((np.linalg.norm(x, axis=1) < CONVERGED) & (th - shrunk < CONVERGED))
         live[h[done]] = False
-        thr[h] = np.maximum(min_dist, np.minimum(th, 3.0 * rm + min_dist))
+        thr[h] = shrunk
     return T, fitness, rmse
 
 
