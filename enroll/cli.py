@@ -481,7 +481,7 @@ class Align:
 
         obj = ObjectDir(self.root, self.object)
         if self.auto:
-            from enroll.align.auto import run_auto
+            from enroll.align.auto import ambiguous, run_auto
 
             r = run_auto(obj, self.symmetry)
             t = Table("sequence", "fitness", "RMSE mm", "margin", "hypothesis")
@@ -496,6 +496,13 @@ class Align:
                     b.source,
                 )
             out.print(t)
+            for name in ambiguous(fits):
+                out.print(
+                    f"[yellow]![/yellow] {name}: the runner-up scores within "
+                    f"{fits[name].margin:.3f} of the best; the shape and print hardly tell them "
+                    f"apart. Check it in the browser (enroll align --object {self.object}) and "
+                    "step through the close hypotheses."
+                )
             out.print(f"symmetry: {r.state.snapshot.symmetry.describe()}")
             out.print(f"[green]✓[/green] {obj.path / 'alignment.json'}  ({r.seconds:.1f} s)")
             return

@@ -72,6 +72,29 @@ def test_register_recovers_the_true_relative_pose(epsom: ObjectDir) -> None:  # 
         assert e2.rot_deg < BAR_DEG and e2.trans_mm < BAR_MM
 
 
+def test_auto_says_which_sequences_are_ambiguous(
+    epsom: ObjectDir,  # noqa: F811
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """`enroll align --auto` names each sequence whose margin to the runner-up is under
+    AMBIGUOUS_MARGIN and says how to check it; the brush's margins are well over it."""
+    import enroll.align.auto as auto
+    from enroll.align.state import SequenceFit
+    from enroll.cli import main
+
+    fits = {"a": SequenceFit(0.9, 0.001, 0.5), "b": SequenceFit(0.9, 0.001, 0.01)}
+    assert auto.ambiguous({**fits, "ref": SequenceFit()}) == ["b"]
+    argv = ["align", "--object", epsom.path.name, "--root", str(epsom.path.parent), "--auto"]
+    assert main(argv) == 0
+    assert "step through" not in capsys.readouterr().out
+    monkeypatch.setattr(auto, "AMBIGUOUS_MARGIN", 100.0)  # every margin under it
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "seq_001: the runner-up" in out and "seq_002: the runner-up" in out
+    assert f"enroll align --object {epsom.path.name}" in out
+
+
 def test_auto_writes_alignment_and_model_meeting_the_bar(epsom: ObjectDir) -> None:  # noqa: F811
     r = run_auto(epsom)
     rec = read_alignment_file(epsom.path / "alignment.json")

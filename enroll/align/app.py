@@ -19,7 +19,14 @@ import numpy as np
 import viser
 from scipy.spatial.transform import Rotation
 
-from enroll.align.auto import auto_align, center_frame, merged_model, propose_symmetry
+from enroll.align.auto import (
+    ambiguous,
+    auto_align,
+    center_frame,
+    margin_modulo,
+    merged_model,
+    propose_symmetry,
+)
 from enroll.align.registration import Prepared, Registration, RegistrationConfig, prepare, refine
 from enroll.align.state import AlignmentState, SequenceFit, restore
 from enroll.align.symmetry import principal_frame
@@ -272,7 +279,18 @@ class AlignApp:
         self._alt_index = {n: 0 for n in regs}
         self._sync()
         worst = min(r.margin for r in regs.values())
-        self._say(f"auto-aligned in {time.perf_counter() - t:.1f} s; smallest margin {worst:.3f}")
+        text = f"auto-aligned in {time.perf_counter() - t:.1f} s; smallest margin {worst:.3f}"
+        # ambiguous modulo the symmetry set: a symmetric object's twin answers are one answer
+        snap = self.state.snapshot
+        close = ambiguous(
+            {
+                n: SequenceFit(margin=margin_modulo(r, snap.symmetry, snap.T_ref_obj))
+                for n, r in regs.items()
+            }
+        )
+        if close:
+            text += f" (ambiguous: {', '.join(close)}; step through the close hypotheses)"
+        self._say(text)
 
     def _refine(self) -> None:
         name = self.selected.value

@@ -25,6 +25,13 @@ from enroll.symmetry import SymmetrySpec
 
 log = logging.getLogger(__name__)
 
+# A sequence whose best alignment beats the runner-up (modulo the symmetry) by less than this
+# is reported as ambiguous, for the person to check. Measured with benchmarks/bench_align.py
+# on the 7 demo objects and 14 meshes not designed here (3 sequences x 20 views): every wrong
+# answer but one had a margin of 0.022 or less (near-symmetric shapes, a print-only sphere,
+# a wheel's turn about its axis); every right one at least 0.031.
+AMBIGUOUS_MARGIN = 0.03
+
 
 @dataclass(frozen=True)
 class AutoResult:
@@ -130,6 +137,11 @@ def refuted_by_views(
     return views_refute
 
 
+def ambiguous(fits: Mapping[str, SequenceFit]) -> list[str]:
+    """The sequences whose margin to the runner-up is under AMBIGUOUS_MARGIN, in order."""
+    return [n for n, f in fits.items() if f.margin is not None and f.margin < AMBIGUOUS_MARGIN]
+
+
 def center_frame(data: list[SequenceData], state: AlignmentState, axes: np.ndarray) -> np.ndarray:
     """T_ref_obj with the origin at the merged cloud's centre and the given axes (3, 3)."""
     m = merged_model(data, state)
@@ -197,9 +209,12 @@ def run_auto(
 
 
 __all__ = [
+    "AMBIGUOUS_MARGIN",
     "AutoResult",
+    "ambiguous",
     "auto_align",
     "center_frame",
+    "margin_modulo",
     "merged_model",
     "prepare_all",
     "propose_symmetry",
