@@ -2,6 +2,7 @@
 
     python benchmarks/bench_align.py [--objects epsom_salts,...] [--models PATH[:SCALE],...]
                                      [--symmetry NAME=SPEC ...] [--views 20] [--root DIR]
+                                     [--repeat N]
 
 Per object: calibrate the mock rig (once per root), capture three resting poses (`enroll
 capture` on the mock rig; --models simulates a textured mesh you did not design, scaled by
@@ -18,7 +19,9 @@ turn the shape itself cannot tell from the truth, as for a near-symmetric mesh),
 symmetry detected; then Auto-align's time (wall and CPU, load and
 save included), the registration's part of it (wall and CPU: features, hypotheses, scoring,
 ICP of both sequences) and Refine (ICP)'s median time on one sequence (wall, and CPU in brackets:
-on a shared machine the wall time also counts other processes).
+on a shared machine the wall time also counts other processes). --repeat N runs the automatic
+alignment N times per object and prints the fastest (the answers are the same every time; a
+shared machine's noise only ever adds time).
 """
 
 from __future__ import annotations
@@ -89,6 +92,7 @@ def main() -> None:
     ap.add_argument("--symmetry", action="append", default=[], metavar="NAME=SPEC")
     ap.add_argument("--views", type=int, default=20)
     ap.add_argument("--root", type=Path, default=None)
+    ap.add_argument("--repeat", type=int, default=1)
     args = ap.parse_args()
     true_symmetry = dict(TRUE_SYMMETRY)
     for item in args.symmetry:
@@ -118,9 +122,13 @@ def main() -> None:
                 CaptureConfig(object=name, root=root, sequences=3, views=args.views),
                 quiet,
             )
-        c0, w0 = time.process_time(), time.perf_counter()
-        r = run_auto(obj)
-        wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+        runs = []
+        for _ in range(max(1, args.repeat)):
+            c0, w0 = time.process_time(), time.perf_counter()
+            r = run_auto(obj)
+            runs.append((time.perf_counter() - w0, time.process_time() - c0, r))
+        wall, cpu = min(w for w, _, _ in runs), min(c for _, c, _ in runs)
+        r = min(runs, key=lambda x: x[2].register_seconds)[2]
         sym = SymmetrySpec.parse(true_symmetry.get(name, "none"))
         mesh = demo_mesh(name) if model is None else trimesh.load(model, force="mesh")
         center = np.asarray(mesh.vertices).mean(0)
@@ -138,7 +146,7 @@ def main() -> None:
         P = {d.name: prepare(d, RegistrationConfig()) for d in data}
         other = next(n for n in T if n != ref)
         times, cpu_times = [], []
-        for _ in range(5):
+        for _ in range(5 * max(1, args.repeat)):
             t, tc = time.perf_counter(), time.process_time()
             refine(P[other], P[ref], r.state.T_ref(other))
             times.append(time.perf_counter() - t)
