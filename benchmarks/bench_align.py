@@ -10,7 +10,7 @@ SCALE to metres, e.g. pybullet's data folder: `pip download --no-deps pybullet` 
 pybullet_data/), then run the automatic alignment and compare each sequence's pose relative to
 the reference with the simulator's truth, modulo the object's true (geometric) symmetry:
 TRUE_SYMMETRY for the demo objects, `--symmetry NAME=SPEC` for a mesh (SPEC as `enroll align
---symmetry` takes it, in the mesh's own axes about its centre; a torus lying in its xz-plane:
+--symmetry` takes it, in the mesh's own axes about its surface centroid; a torus lying in its xz-plane:
 `torus_textured=y:continuous,x:2`), none otherwise.
 Columns: rotation error (deg), translation error at the object's centre (mm), margin to the
 distinct runner-up, how far the surface moves off itself under the error (99th percentile
@@ -131,8 +131,11 @@ def main() -> None:
         r = min(runs, key=lambda x: x[2].register_seconds)[2]
         sym = SymmetrySpec.parse(true_symmetry.get(name, "none"))
         mesh = demo_mesh(name) if model is None else trimesh.load(model, force="mesh")
-        center = np.asarray(mesh.vertices).mean(0)
-        surface = trimesh.sample.sample_surface(mesh, 20000, seed=0)[0] - center
+        # the surface's centroid (samples even by area), about which a symmetric mesh is
+        # symmetric: the vertices' mean is not (a tessellation is denser where it curves)
+        samples = trimesh.sample.sample_surface(mesh, 20000, seed=0)[0]
+        center = samples.mean(0)
+        surface = samples - center
         tree = cKDTree(surface)
         # judged in the mesh frame moved to the mesh's centre, about whose axes it is symmetric
         truth = {
