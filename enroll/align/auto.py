@@ -26,10 +26,11 @@ from enroll.symmetry import SymmetrySpec
 log = logging.getLogger(__name__)
 
 # A sequence whose best alignment beats the runner-up (modulo the symmetry) by less than this
-# is reported as ambiguous, for the person to check. Measured with benchmarks/bench_align.py
-# on the 7 demo objects and 14 meshes not designed here (3 sequences x 20 views): every wrong
-# answer but one had a margin of 0.022 or less (near-symmetric shapes, a print-only sphere,
-# a wheel's turn about its axis); every right one at least 0.031.
+# is reported as ambiguous, for the person to check: the views and the print hardly decide.
+# Measured with benchmarks/bench_align.py (3 sequences x 20 views): the 7 demo objects' margins
+# were 0.108 or more; on 21 meshes not designed here, 7 of the 11 wrong answers fell under it
+# (near-symmetric shapes, a print-only sphere), and so did 9 right ones, each a near-symmetric
+# shape whose runner-up is its near-twin. Confident wrong answers remain (a 4.5° drift at 0.53).
 AMBIGUOUS_MARGIN = 0.03
 
 
