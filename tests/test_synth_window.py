@@ -222,7 +222,7 @@ def test_compose_pose_is_the_whole_crop_composition(seed: int, phi: float, blend
 def test_feather_in_a_window_with_the_margin_is_the_whole_image_feather(
     seed: int, sigma: float
 ) -> None:
-    from enroll.synth.compositor import window_margin
+    from enroll.synth.blend import feather_radius
 
     rng = np.random.default_rng(seed)
     H, W = 120, 140
@@ -233,7 +233,7 @@ def test_feather_in_a_window_with_the_margin_is_the_whole_image_feather(
     cut = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
     under = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
     whole = blend_cutout(cut, sil, under, "feather", sigma)
-    m = window_margin("feather", sigma)
+    m = feather_radius(sigma) + 1  # the blur's reach, and a pixel to spare
     rows, cols = np.flatnonzero(sil.any(1)), np.flatnonzero(sil.any(0))
     y0, y1 = max(rows[0] - m, 0), min(rows[-1] + 1 + m, H)
     x0, x1 = max(cols[0] - m, 0), min(cols[-1] + 1 + m, W)

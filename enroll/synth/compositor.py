@@ -116,15 +116,6 @@ def scene_depth_in(depth: np.ndarray | None, scale: float, depth_scale: float) -
     return np.clip(z, 0, 65535).astype(np.uint16)
 
 
-def window_margin(blend: str, feather_px: float) -> int:
-    """Pixels to keep around the silhouette when blending in a window that the feather's blur
-    sees as the whole image: its Gaussian (OpenCV's float kernel reaches round(4 sigma) pixels)
-    must see the window's edge no sooner than the whole image's zeros, so its reflected border
-    adds nothing. `compose_pose` keeps 1 and pads the blur instead (`blend.pad_for`): the
-    zeros need not be warped, encoded and tested."""
-    return int(np.ceil(4 * feather_px)) + 2 if blend == "feather" and feather_px > 0 else 1
-
-
 def nearest_depth(depth: np.ndarray, mask: np.ndarray) -> float | None:
     """The least nonzero value of the (h, w) uint16 `depth` where the (h, w) bool `mask` is
     set, or None if there is none (0 = no depth)."""
