@@ -40,7 +40,6 @@ class NearestGrid:
         self, points: np.ndarray, cell: float, reach: float, max_cells: int = 1_000_000
     ) -> None:
         self.points = np.asarray(points, np.float64)
-        self.reach = float(reach)
         lo = self.points.min(0) - reach
         size = self.points.max(0) + reach - lo
         cell = max(float(cell), float(np.prod(size) / max_cells) ** (1.0 / 3.0))

@@ -26,7 +26,7 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 
 from enroll.align.evidence import EvidenceConfig, ViewStack, pair_evidence
-from enroll.align.grid import NearestGrid
+from enroll.align.grid import NearestGrid, NearestLookup
 from enroll.align.icp import batch_icp, robust_icp, small_rot, tukey
 from enroll.align.views import SequenceData, ViewData
 from enroll.clouds import backproject
@@ -137,8 +137,10 @@ class Registration:
 class Prepared:
     """A sequence ready for registration: coarse and fine clouds (points, normals), FPFH
     features of the coarse one, principal frame (centre (3,), axes (3, 3) columns), score
-    points and views. plate_z: the plate's height as this sequence's depth measured it around
-    the object (m, plate frame; see `plate_level`)."""
+    points and views. lookup_coarse: the coarse cloud's nearest points for the hypotheses' short
+    ICP (a `NearestGrid`, or its k-d tree when `grid_cell_m` is 0). plate_z: the plate's
+    height as this sequence's depth measured it around the object (m, plate frame; see
+    `plate_level`)."""
 
     coarse: np.ndarray
     coarse_n: np.ndarray
@@ -153,7 +155,7 @@ class Prepared:
     stack: ViewStack
     tree_coarse: cKDTree
     tree_fine: cKDTree
-    grid_coarse: NearestGrid
+    lookup_coarse: NearestLookup
     plate_z: float = 0.0
 
 
@@ -177,6 +179,7 @@ def prepare(seq: SequenceData, config: RegistrationConfig = RegistrationConfig()
     rng = np.random.default_rng(0)
     pick = rng.choice(len(cp), min(config.score_points, len(cp)), replace=False)
     rgb = _chroma(np.asarray(c.colors))
+    tree = cKDTree(cp)
     return Prepared(
         cp,
         np.asarray(c.normals),
@@ -189,10 +192,12 @@ def prepare(seq: SequenceData, config: RegistrationConfig = RegistrationConfig()
         rgb[pick],
         rgb,
         ViewStack(seq.views, config.evidence),
-        cKDTree(cp),
+        tree,
         cKDTree(fine_p),
-        # the hypotheses' short ICP looks up the coarse cloud this far out at most
-        NearestGrid(cp, config.grid_cell_m, 2 * config.icp_max_dist_m),
+        # the hypotheses' short ICP looks up the coarse cloud, this far out at most
+        NearestGrid(cp, config.grid_cell_m, 2 * config.icp_max_dist_m)
+        if config.grid_cell_m > 0
+        else tree,
         plate_level(seq.views, center),
     )
 
@@ -681,7 +686,7 @@ def register(
     Ts, fits, rmses = batch_icp(
         a.coarse[sub],
         a.coarse_n[sub],
-        b.grid_coarse if config.grid_cell_m > 0 else b.tree_coarse,
+        b.lookup_coarse,
         b.coarse,
         b.coarse_n,
         np.stack([T for _, T in starts]),
