@@ -19,7 +19,6 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from enroll.errors import InvalidInputError
 from enroll.geometry import make_T, rot_axis, rotation_angle
@@ -267,11 +266,17 @@ def _axis_name(a: np.ndarray | tuple) -> str:
 
 def _quat(R: np.ndarray) -> tuple[float, np.ndarray]:
     """(w, (3,) v) unit quaternion of a rotation (w ≥ 0)."""
+    from scipy.spatial.transform import Rotation  # see _axis_angle
+
     x, y, z, w = Rotation.from_matrix(R).as_quat()
     return float(w), np.array([x, y, z])
 
 
 def _axis_angle(R: np.ndarray) -> tuple[np.ndarray, float]:
+    # imported here: scipy.spatial takes 0.4 s to import, and `enroll synthesize` reads every
+    # alignment.json through this module before its workers can start
+    from scipy.spatial.transform import Rotation
+
     rv = Rotation.from_matrix(R).as_rotvec()
     ang = float(np.linalg.norm(rv))
     axis = rv / ang if ang > 1e-9 else np.array([0.0, 0.0, 1.0])
