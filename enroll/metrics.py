@@ -24,7 +24,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from enroll.synth.labels import R_from_quat, Symmetry, symmetric_angle_error
+from enroll.geometry import R_from_quat
+from enroll.synth.labels import Symmetry, symmetric_angle_error
 
 OCCLUSION_EDGES = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5)
 

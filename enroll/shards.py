@@ -166,8 +166,8 @@ def decode_pose(
     xy (2,) in [-1, 1] (the origin in the crop), quat (4,) wxyz (normalised here), z_m the
     origin's depth in metres (e.g. from the depth map), K_crop (3, 3) the crop's intrinsics.
     """
+    from enroll.geometry import R_from_quat
     from enroll.synth.crop import xy_to_pixel
-    from enroll.synth.labels import R_from_quat
 
     u, v = xy_to_pixel(xy, crop_size)
     ray = np.linalg.solve(np.asarray(K_crop, np.float64), [u, v, 1.0])

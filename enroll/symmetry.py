@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from enroll.errors import InvalidInputError
-from enroll.geometry import make_T, rot_axis, rotation_angle
+from enroll.geometry import make_T, quat_from_R, rot_axis, rotation_angle
 
 _AXES = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
 _MAX_ORDER = 120  # larger finite groups are not what a turntable object has
@@ -137,7 +137,7 @@ class SymmetrySpec:
         parts = [f"{_axis_name(a)}:continuous" for a in self.continuous]
         axes: list[tuple[np.ndarray, int]] = []  # every discrete axis with its order
         for g in self.discrete_rotations(with_identity=False):
-            axis, _ = _axis_angle(g)
+            axis = _axis(g)
             if any(abs(abs(float(axis @ a)) - 1) < 1e-6 for a, _ in axes):
                 continue
             order = max(
@@ -266,20 +266,12 @@ def _axis_name(a: np.ndarray | tuple) -> str:
 
 def _quat(R: np.ndarray) -> tuple[float, np.ndarray]:
     """(w, (3,) v) unit quaternion of a rotation (w ≥ 0)."""
-    from scipy.spatial.transform import Rotation  # see _axis_angle
-
-    x, y, z, w = Rotation.from_matrix(R).as_quat()
-    return float(w), np.array([x, y, z])
+    q = quat_from_R(R)
+    return float(q[0]), q[1:]
 
 
-def _axis_angle(R: np.ndarray) -> tuple[np.ndarray, float]:
-    # imported here: scipy.spatial takes 0.4 s to import, and `enroll synthesize` reads every
-    # alignment.json through this module before its workers can start
-    from scipy.spatial.transform import Rotation
-
-    rv = Rotation.from_matrix(R).as_rotvec()
-    ang = float(np.linalg.norm(rv))
-    axis = rv / ang if ang > 1e-9 else np.array([0.0, 0.0, 1.0])
-    if axis[np.argmax(np.abs(axis))] < 0:
-        axis = -axis
-    return axis, ang
+def _axis(R: np.ndarray) -> np.ndarray:
+    """(3,) unit axis of a rotation other than the identity, its largest component positive."""
+    _, v = _quat(R)
+    axis = v / max(float(np.linalg.norm(v)), 1e-12)
+    return -axis if axis[np.argmax(np.abs(axis))] < 0 else axis

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 import trimesh
@@ -27,6 +30,13 @@ def test_parse_and_group_elements() -> None:
     # the short form names as few axes as make the group again
     assert back.describe() == "z:6,x:2"
     assert SymmetrySpec.parse("x:2,z:4").describe() == "z:4,x:2"
+
+
+@pytest.mark.parametrize("spec", ["z:3,x:2", "x:5", "y:3", "0 0.6 0.8:3", "z:continuous,y:2"])
+def test_describe_names_each_axis_it_turns_about(spec: str) -> None:
+    """The short form reads an axis off each group element (its quaternion's vector part):
+    groups whose axes a mixed-up component would move elsewhere give their own spec back."""
+    assert SymmetrySpec.parse(spec).describe() == spec
 
 
 @pytest.mark.parametrize(
@@ -171,3 +181,17 @@ def test_a_scan_sampled_unevenly_along_its_axis_keeps_its_flip(turn: float) -> N
     R = rot_axis([1, 2, 0], turn)
     det = detect(p @ R.T, n @ R.T)
     assert det.spec.axis() is not None and len(det.spec.discrete) == 1  # z:continuous and a flip
+
+
+def test_synthesis_reads_symmetries_without_scipy() -> None:
+    """`enroll synthesize` reads every alignment.json (its symmetry too) in the main process
+    before a worker starts; scipy.spatial alone took 0.4 s of that to import."""
+    code = (
+        "import sys; import enroll.synth.run, enroll.synth.source, enroll.align.state;"
+        "from enroll.symmetry import SymmetrySpec;"
+        "s = SymmetrySpec.parse('z:continuous,x:2'); s.describe();"
+        "list(SymmetrySpec.from_json(s.to_json()).candidates_near(s.discrete_rotations()[1]));"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] == 'scipy'))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"

@@ -11,9 +11,9 @@ from scipy.spatial.distance import pdist
 from scipy.spatial.transform import Rotation
 
 from enroll import metrics
-from enroll.geometry import rot_axis
+from enroll.geometry import quat_from_R, rot_axis
 from enroll.synth.crop import xy_target
-from enroll.synth.labels import Symmetry, quat_from_R
+from enroll.synth.labels import Symmetry
 
 X, Y, Z = np.eye(3)
 

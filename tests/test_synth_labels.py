@@ -7,15 +7,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from enroll.geometry import rot_axis
+from enroll.geometry import R_from_quat, quat_from_R, quat_mul, rot_axis
 from enroll.synth.labels import (
-    R_from_quat,
     Symmetry,
     canonical_quat,
     canonical_rotation,
     close_group,
-    quat_from_R,
-    quat_mul,
     swing_twist,
     symmetric_angle_error,
 )

@@ -15,11 +15,12 @@ import pytest
 from enroll.cli import main
 from enroll.devices.mock import demo_mesh
 from enroll.errors import EnrollError, InvalidInputError
+from enroll.geometry import R_from_quat
 from enroll.shards import PoseShards, decode_pose, verify
 from enroll.synth.backgrounds import NoBackgroundsError, RenderConfig, render_backgrounds
 from enroll.synth.compositor import PoseConfig
 from enroll.synth.inplane import project
-from enroll.synth.labels import R_from_quat, Symmetry, canonical_quat
+from enroll.synth.labels import Symmetry, canonical_quat
 from enroll.synth.run import SynthConfig, synthesize
 from enroll.synth.source import NotAlignedError
 from tests.synth_helpers import enrolled_root

@@ -14,13 +14,12 @@ Quaternions are (w, x, y, z), Hamilton convention, the rotation R(q) acting on c
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-from enroll.geometry import rot_axis, skew
+from enroll.geometry import quat_conj, quat_from_R, quat_mul, rot_axis, skew
 
 
 @dataclass(frozen=True)
@@ -85,60 +84,6 @@ def close_group(rotations: Sequence[np.ndarray], max_size: int = 120) -> np.ndar
 
 
 # ---------------------------------------------------------------- quaternions
-
-
-def quat_from_R(R: np.ndarray) -> np.ndarray:
-    """(4,) unit quaternion wxyz of a (3, 3) rotation (Shepperd's method), sign with w >= 0."""
-    # plain floats: one label per sample, where numpy's per-call cost would be most of it
-    M = np.asarray(R, np.float64).tolist()
-    tr = M[0][0] + M[1][1] + M[2][2]
-    i = max(range(4), key=[tr, M[0][0], M[1][1], M[2][2]].__getitem__)  # first of equals
-    if i == 0:
-        w = math.sqrt(max(1.0 + tr, 0.0)) / 2
-        q = [w, (M[2][1] - M[1][2]) / (4 * w), (M[0][2] - M[2][0]) / (4 * w),
-             (M[1][0] - M[0][1]) / (4 * w)]  # fmt: skip
-    else:
-        a = i - 1
-        b, c = (a + 1) % 3, (a + 2) % 3
-        s = math.sqrt(max(1.0 + M[a][a] - M[b][b] - M[c][c], 0.0)) * 2  # 4 |q_a|
-        q = [0.0] * 4
-        q[0] = (M[c][b] - M[b][c]) / s
-        q[1 + a] = s / 4
-        q[1 + b] = (M[b][a] + M[a][b]) / s
-        q[1 + c] = (M[c][a] + M[a][c]) / s
-    n = math.sqrt(sum(v * v for v in q))
-    out = np.array(q) / n
-    return -out if out[0] < 0 else out
-
-
-def R_from_quat(q: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation of a (4,) quaternion wxyz (normalised here)."""
-    w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product a ⊗ b of (4,) wxyz quaternions: R(a ⊗ b) = R(a) R(b)."""
-    w1, x1, y1, z1 = a
-    w2, x2, y2, z2 = b
-    return np.array(
-        [
-            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-        ]
-    )
-
-
-def quat_conj(q: np.ndarray) -> np.ndarray:
-    return np.array([q[0], -q[1], -q[2], -q[3]])
 
 
 def swing_twist(q: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
