@@ -190,3 +190,21 @@ def test_plate_origin_stays_at_the_table_origin(
 
 def test_rot_axis_of_a_zero_axis_is_nan() -> None:
     assert np.isnan(g.rot_axis([0.0, 0.0, 0.0], 0.3)).all()
+
+
+@given(rigid())
+def test_quaternions_agree_with_scipy_and_keep_w_non_negative(T: np.ndarray) -> None:
+    R = T[:3, :3]
+    q = g.quat_from_R(R)
+    x, y, z, w = Rotation.from_matrix(R).as_quat()
+    ref = np.array([w, x, y, z]) * (1.0 if w >= 0 else -1.0)
+    assert q[0] >= 0 and abs(np.linalg.norm(q) - 1) < 1e-12
+    assert np.allclose(q, ref, atol=1e-9) or abs(q[0]) < 1e-9  # w = 0: either sign is right
+    assert np.allclose(g.R_from_quat(q), R, atol=1e-9)
+
+
+@given(rigid(), rigid())
+def test_quaternion_product_is_matrix_product(A: np.ndarray, B: np.ndarray) -> None:
+    qa, qb = g.quat_from_R(A[:3, :3]), g.quat_from_R(B[:3, :3])
+    assert np.allclose(g.R_from_quat(g.quat_mul(qa, qb)), A[:3, :3] @ B[:3, :3], atol=1e-9)
+    assert np.allclose(g.R_from_quat(g.quat_conj(qa)), A[:3, :3].T, atol=1e-9)

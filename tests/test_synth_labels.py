@@ -55,20 +55,6 @@ def _orbit(R: np.ndarray, sym: Symmetry) -> np.ndarray:
     return np.einsum("ij,kjl,mln->kmin", R, sym.discrete, rots).reshape(-1, 3, 3)
 
 
-@settings(deadline=None)  # a loaded CI machine, not slow code
-@given(rotations())
-def test_quaternion_round_trip_and_sign(R: np.ndarray) -> None:
-    q = quat_from_R(R)
-    assert q[0] >= 0 and abs(np.linalg.norm(q) - 1) < 1e-12
-    assert np.allclose(R_from_quat(q), R, atol=1e-9)
-
-
-@settings(deadline=None)  # a loaded CI machine, not slow code
-@given(rotations(), rotations())
-def test_quaternion_product_is_matrix_product(A: np.ndarray, B: np.ndarray) -> None:
-    assert np.allclose(R_from_quat(quat_mul(quat_from_R(A), quat_from_R(B))), A @ B, atol=1e-9)
-
-
 def test_group_closure() -> None:
     assert len(close_group([Z4])) == 4
     assert len(close_group([Z4, X2])) == 8  # dihedral D4

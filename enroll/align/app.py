@@ -17,7 +17,6 @@ from pathlib import Path
 
 import numpy as np
 import viser
-from scipy.spatial.transform import Rotation
 
 from enroll.align.auto import (
     ambiguous,
@@ -34,7 +33,7 @@ from enroll.align.views import SequenceData, load_object
 from enroll.clouds import Alignment, write_model_cloud
 from enroll.dataset import ObjectDir
 from enroll.errors import EnrollError, InvalidInputError
-from enroll.geometry import inv_T, make_T
+from enroll.geometry import R_from_quat, inv_T, make_T, quat_from_R
 from enroll.symmetry import SymmetrySpec
 
 log = logging.getLogger(__name__)
@@ -57,13 +56,11 @@ def check_port(host: str, port: int) -> None:
 
 def _pose(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(wxyz, position) of a (4, 4) transform, as viser wants them."""
-    x, y, z, w = Rotation.from_matrix(T[:3, :3]).as_quat()
-    return np.array([w, x, y, z]), T[:3, 3].copy()
+    return quat_from_R(T[:3, :3]), T[:3, 3].copy()
 
 
 def _matrix(wxyz: np.ndarray, position: np.ndarray) -> np.ndarray:
-    w, x, y, z = np.asarray(wxyz, np.float64)
-    return make_T(Rotation.from_quat([x, y, z, w]).as_matrix(), np.asarray(position))
+    return make_T(R_from_quat(wxyz), np.asarray(position, np.float64))
 
 
 def _on_release(cb):
