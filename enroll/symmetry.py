@@ -117,9 +117,8 @@ class SymmetrySpec:
             if a is None:
                 yield G
                 continue
-            M = R @ G.T
-            w, v = _quat(M)
-            theta = 2.0 * np.arctan2(float(v @ a), w)
+            q = quat_from_R(R @ G.T)  # w, v: the turn about a is twice atan2(v · a, w)
+            theta = 2.0 * np.arctan2(float(q[1:] @ a), q[0])
             yield rot_axis(a, theta) @ G
 
     def distance_deg(self, R_a: np.ndarray, R_b: np.ndarray) -> float:
@@ -264,14 +263,8 @@ def _axis_name(a: np.ndarray | tuple) -> str:
     return " ".join(f"{x:.4g}" for x in a)
 
 
-def _quat(R: np.ndarray) -> tuple[float, np.ndarray]:
-    """(w, (3,) v) unit quaternion of a rotation (w ≥ 0)."""
-    q = quat_from_R(R)
-    return float(q[0]), q[1:]
-
-
 def _axis(R: np.ndarray) -> np.ndarray:
     """(3,) unit axis of a rotation other than the identity, its largest component positive."""
-    _, v = _quat(R)
+    v = quat_from_R(R)[1:]
     axis = v / max(float(np.linalg.norm(v)), 1e-12)
     return -axis if axis[np.argmax(np.abs(axis))] < 0 else axis
