@@ -6,7 +6,7 @@
 
 Per object: calibrate the mock rig (once per root), capture three resting poses (`enroll
 capture` on the mock rig; --models simulates a textured mesh you did not design, scaled by
-SCALE to metres, e.g. pybullet's data folder: `pip download --no-deps pybullet` and unzip its
+SCALE to metres (or by SXxSYxSZ along its axes), e.g. pybullet's data folder: `pip download --no-deps pybullet` and unzip its
 pybullet_data/), then run the automatic alignment and compare each sequence's pose relative to
 the reference with the simulator's truth, modulo the object's true (geometric) symmetry:
 TRUE_SYMMETRY for the demo objects, `--symmetry NAME=SPEC` for a mesh (SPEC as `enroll align
@@ -68,7 +68,10 @@ def scaled_model(spec: str, out_dir: Path) -> tuple[str, Path]:
     path = Path(path_s)
     mesh = trimesh.load(path, force="mesh")
     if scale_s:
-        mesh.apply_scale(float(scale_s))
+        # SCALE, or SXxSYxSZ along the mesh's axes (pybullet's jenga block is a unit cube
+        # its URDF stretches)
+        factors = [float(f) for f in scale_s.split("x")]
+        mesh.apply_transform(np.diag([*(factors * 3 if len(factors) == 1 else factors), 1.0]))
     out_dir.mkdir(parents=True, exist_ok=True)
     name = path.stem.replace(".", "_")
     dst = out_dir / f"{name}.glb"

@@ -136,6 +136,14 @@ def view_cloud(
             o3d.geometry.KDTreeSearchParamHybrid(config.normal_radius_m, config.normal_max_nn)
         )
         pcd.orient_normals_towards_camera_location(T_plate_cam[:3, 3])
+    elif len(pcd.points):
+        # Too few to fit a plane (a dark face gives a stray pixel or two), but every view
+        # must carry normals: open3d's `+=` drops all of a cloud's normals when it adds one
+        # without, and the fused cloud of a domino standing on edge had lost them all.
+        to_cam = T_plate_cam[:3, 3] - np.asarray(pcd.points)
+        pcd.normals = o3d.utility.Vector3dVector(
+            to_cam / np.maximum(np.linalg.norm(to_cam, axis=1, keepdims=True), 1e-12)
+        )
     return pcd
 
 

@@ -165,6 +165,22 @@ def test_too_few_sequences_name_the_step(tmp_path, epsom: ObjectDir) -> None:  #
         load_object(ObjectDir(tmp_path, "nothing"))
 
 
+def test_a_cloud_without_normals_names_the_step(tmp_path, epsom: ObjectDir) -> None:  # noqa: F811
+    import shutil
+
+    from enroll.clouds import read_cloud, write_cloud
+
+    shutil.copytree(epsom.path, tmp_path / epsom.name)
+    obj = ObjectDir(tmp_path, epsom.name)
+    f = obj.sequences()[1].path / "cloud.ply"
+    bare = read_cloud(f)
+    bare.normals = type(bare.normals)()
+    write_cloud(f, bare)
+    assert not read_cloud(f).has_normals()
+    with pytest.raises(EnrollError, match=f"enroll clouds --object {epsom.name}"):
+        load_object(obj)
+
+
 def _looking_down(height_m: float, size_px: int = 40, f_px: float = 200.0):
     """A pinhole camera height_m above the plate looking straight down: K (3, 3), T_cam_plate
     (camera x = plate x, camera y = -plate y, camera z = -plate z)."""

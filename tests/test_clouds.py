@@ -78,8 +78,10 @@ def _cube_view(T_cam_obj: np.ndarray, size: float = 0.06) -> tuple[np.ndarray, n
     return np.where(hit, t, np.nan).astype(np.float32), hit  # z = t since dir has z = 1
 
 
-def test_view_cloud_is_in_the_plate_frame_with_outward_normals() -> None:
-    # A cube standing on the plate at its centre, seen from 0.4 m at 45 degrees.
+def _cube_on_plate() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A 6 cm cube 4 cm off the plate's axis, the plate turned by 0.7 rad, seen from 0.4 m at
+    45 degrees: colour (H, W, 3) (red 200), depth (H, W) m, mask (H, W), T_plate_cam (4, 4).
+    The cube's centre is at (0.04, 0, 0.03) in the plate frame."""
     e = np.deg2rad(45)
     c = np.array([0.0, -0.4 * np.cos(e), 0.4 * np.sin(e)])
     z = -c / np.linalg.norm(c)
@@ -96,7 +98,11 @@ def test_view_cloud_is_in_the_plate_frame_with_outward_normals() -> None:
     depth, mask = _cube_view(T_cam_table @ T_table_cube)
     color = np.zeros((*depth.shape, 3), np.uint8)
     color[..., 0] = 200
-    T_plate_cam = inv_T(T_cam_plate(T_cam_table, theta))
+    return color, depth, mask, inv_T(T_cam_plate(T_cam_table, theta))
+
+
+def test_view_cloud_is_in_the_plate_frame_with_outward_normals() -> None:
+    color, depth, mask, T_plate_cam = _cube_on_plate()
     pcd = view_cloud(color, depth, mask, INTR, T_plate_cam, CloudConfig(mask_erode_px=1))
     p = np.asarray(pcd.points)
     assert len(p) > 50
@@ -107,6 +113,30 @@ def test_view_cloud_is_in_the_plate_frame_with_outward_normals() -> None:
     n = np.asarray(pcd.normals)
     assert np.mean(np.sum(n * q, axis=1) > 0) > 0.95
     np.testing.assert_allclose(np.asarray(pcd.colors)[:, 0], 200 / 255)
+
+
+def test_a_view_with_two_points_keeps_the_fused_cloud_s_normals() -> None:
+    """A dark face gives a view a stray pixel or two, too few to fit a normal. The view must
+    still carry normals (towards its camera): open3d's `+=` drops every normal of a cloud that
+    adds one without, and a domino standing on edge had its fused cloud's normals re-estimated
+    facing either way."""
+    color, depth, mask, T_plate_cam = _cube_on_plate()
+    full = view_cloud(color, depth, mask, INTR, T_plate_cam, CloudConfig(mask_erode_px=1))
+    ys, xs = np.nonzero(mask)
+    few_mask = np.zeros_like(mask)
+    for i in (len(ys) // 3, 2 * len(ys) // 3):  # two pixels, centimetres apart
+        few_mask[ys[i], xs[i]] = True
+    few = view_cloud(color, depth, few_mask, INTR, T_plate_cam, CloudConfig(mask_erode_px=0))
+    p = np.asarray(few.points)
+    assert len(p) == 2 and few.has_normals()
+    to_cam = T_plate_cam[:3, 3] - p
+    np.testing.assert_allclose(
+        np.asarray(few.normals), to_cam / np.linalg.norm(to_cam, axis=1, keepdims=True)
+    )
+    fused = fuse([full, few], CloudConfig())
+    assert fused.has_normals()
+    q = np.asarray(fused.points) - [0.04, 0, 0.03]
+    assert np.mean(np.sum(np.asarray(fused.normals) * q, axis=1) > 0) > 0.95
 
 
 def test_fuse_merges_duplicates_and_drops_outliers() -> None:

@@ -57,7 +57,8 @@ def load_sequence(
     """The cloud.ply and reduced views of one complete sequence. stride: keep every stride-th
     pixel (default: as many as keep the images at least 320 pixels wide).
 
-    Raises EnrollError naming the step to run when the cloud or the calibration is missing.
+    Raises EnrollError naming the step to run when the cloud (or its normals) or the
+    calibration is missing.
     """
     f = seq.path / CLOUD_FILE
     if not f.exists():
@@ -67,7 +68,11 @@ def load_sequence(
         )
     pcd = read_cloud(f)
     if not pcd.has_normals():
-        pcd.estimate_normals()
+        # re-estimated normals would face either way; registration needs them outward
+        raise EnrollError(
+            f"{f} has no normals (written before enroll kept them for every view): "
+            f"run `enroll clouds --object {seq.path.parent.name}` again"
+        )
     rec = seq.record()
     T = rec.T_cam_table_array
     if T is None:
