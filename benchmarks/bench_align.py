@@ -6,12 +6,13 @@
 
 Per object: calibrate the mock rig (once per root), capture three resting poses (`enroll
 capture` on the mock rig; --models simulates a textured mesh you did not design, scaled by
-SCALE to metres (or by SXxSYxSZ along its axes), e.g. pybullet's data folder: `pip download --no-deps pybullet` and unzip its
-pybullet_data/), then run the automatic alignment and compare each sequence's pose relative to
-the reference with the simulator's truth, modulo the object's true (geometric) symmetry:
-TRUE_SYMMETRY for the demo objects, `--symmetry NAME=SPEC` for a mesh (SPEC as `enroll align
---symmetry` takes it, in the mesh's own axes about its surface centroid; a torus lying in its xz-plane:
-`torus_textured=y:continuous,x:2`), none otherwise.
+SCALE to metres, or by SXxSYxSZ along its axes; e.g. pybullet's data folder: `pip download
+--no-deps pybullet` and unzip its pybullet_data/), then run the automatic alignment and
+compare each sequence's pose relative to the reference with the simulator's truth, modulo the
+object's true (geometric) symmetry: TRUE_SYMMETRY for the demo objects, `--symmetry
+NAME=SPEC` for a mesh (SPEC as `enroll align --symmetry` takes it, in the mesh's own axes
+about its surface centroid; a torus lying in its xz-plane: `torus_textured=y:continuous,x:2`),
+none otherwise.
 Columns: rotation error (deg), translation error at the object's centre (mm), margin to the
 distinct runner-up, how far the surface moves off itself under the error (99th percentile
 of each surface point's distance to the nearest surface point, mm: small when the error is a
@@ -71,6 +72,8 @@ def scaled_model(spec: str, out_dir: Path) -> tuple[str, Path]:
         # SCALE, or SXxSYxSZ along the mesh's axes (pybullet's jenga block is a unit cube
         # its URDF stretches)
         factors = [float(f) for f in scale_s.split("x")]
+        if len(factors) not in (1, 3):
+            raise SystemExit(f"--models {spec}: write PATH:SCALE or PATH:SXxSYxSZ")
         mesh.apply_transform(np.diag([*(factors * 3 if len(factors) == 1 else factors), 1.0]))
     out_dir.mkdir(parents=True, exist_ok=True)
     name = path.stem.replace(".", "_")
