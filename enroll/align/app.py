@@ -22,7 +22,7 @@ from enroll.align.auto import (
     ambiguous,
     auto_align,
     center_frame,
-    margin_modulo,
+    fits_modulo,
     merged_model,
     propose_symmetry,
 )
@@ -278,13 +278,7 @@ class AlignApp:
         worst = min(r.margin for r in regs.values())
         text = f"auto-aligned in {time.perf_counter() - t:.1f} s; smallest margin {worst:.3f}"
         # ambiguous modulo the symmetry set: a symmetric object's twin answers are one answer
-        snap = self.state.snapshot
-        close = ambiguous(
-            {
-                n: SequenceFit(margin=margin_modulo(r, snap.symmetry, snap.T_ref_obj))
-                for n, r in regs.items()
-            }
-        )
+        close = ambiguous(fits_modulo(regs, self.state))
         if close:
             text += f" (ambiguous: {', '.join(close)}; step through the close hypotheses)"
         self._say(text)

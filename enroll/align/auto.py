@@ -162,6 +162,18 @@ def margin_modulo(r: Registration, spec: SymmetrySpec, T_ref_obj: np.ndarray) ->
     return 1.0
 
 
+def fits_modulo(regs: Mapping[str, Registration], state: AlignmentState) -> dict[str, SequenceFit]:
+    """Each registration's fit, its margin taken modulo the state's symmetry in its object
+    frame: the margin that matters is to the best answer the symmetry does not make the same."""
+    snap = state.snapshot
+    return {
+        n: SequenceFit(
+            r.best.fitness, r.best.rmse_m, margin_modulo(r, snap.symmetry, snap.T_ref_obj)
+        )
+        for n, r in regs.items()
+    }
+
+
 def run_auto(
     obj: ObjectDir,
     symmetry: str | None = None,
@@ -183,15 +195,7 @@ def run_auto(
     det = propose_symmetry(data, state, prepared)
     state.set_object_frame(det.T_points_obj)
     state.set_symmetry(spec if spec is not None else det.spec)
-    # the margin that matters: to the best answer the symmetry does not make the same
-    sym = state.snapshot.symmetry
-    state.set_poses(
-        {},
-        {
-            n: SequenceFit(r.best.fitness, r.best.rmse_m, margin_modulo(r, sym, det.T_points_obj))
-            for n, r in regs.items()
-        },
-    )
+    state.set_poses({}, fits_modulo(regs, state))
     if save:
         state.save()
         write_model_cloud(obj, Alignment(state.T_obj_plate()))
@@ -215,6 +219,7 @@ __all__ = [
     "ambiguous",
     "auto_align",
     "center_frame",
+    "fits_modulo",
     "margin_modulo",
     "merged_model",
     "prepare_all",
