@@ -11,7 +11,14 @@ from test_align_capture import epsom  # noqa: F401  (the session's capture)
 
 from enroll.align.auto import run_auto
 from enroll.align.evidence import EvidenceConfig, ViewStack, evidence
-from enroll.align.registration import prepare, refine, register
+from enroll.align.registration import (
+    RegistrationConfig,
+    prepare,
+    refine,
+    register,
+    score,
+    score_many,
+)
 from enroll.align.state import AUTOSAVE_FILE, AlignmentState, read_alignment_file, restore
 from enroll.align.truth import relative_error, true_T_obj_plate
 from enroll.align.views import load_object
@@ -70,6 +77,30 @@ def test_register_recovers_the_true_relative_pose(epsom: ObjectDir) -> None:  # 
         h = refine(P[k], P[0], r.best.T_b_a)
         e2 = relative_error(h.T_b_a, truth[0], truth[k], SymmetrySpec(), c)
         assert e2.rot_deg < BAR_DEG and e2.trans_mm < BAR_MM
+
+
+def test_hypotheses_scored_together_score_as_each_alone(epsom: ObjectDir) -> None:  # noqa: F811
+    """score_many projects many hypotheses in one pass (in chunks): each must get the scores
+    it gets alone, across a chunk's end, with no hypothesis's points counted for another."""
+    data = load_object(epsom)
+    a, b = prepare(data[1]), prepare(data[0])
+    seqs = epsom.sequences()
+    T_true = inv_T(true_T_obj_plate(seqs[0])) @ true_T_obj_plate(seqs[1])
+    c = data[0].points.mean(0)
+    Ts = [make_T(np.eye(3), [0.002 * k, -0.001 * k, 0.0]) @ T_true for k in range(-9, 10)]
+    for deg in (90.0, 180.0):
+        F = rot_axis([1.0, 0.0, 0.0], np.radians(deg))
+        Ts.append(make_T(F, c - F @ c) @ T_true)
+    cfg = RegistrationConfig()
+    together = score_many(np.stack(Ts), a, b, cfg, [f"h{k}" for k in range(len(Ts))])
+    alone = [score(T, a, b, cfg, f"h{k}") for k, T in enumerate(Ts)]
+    assert len(together) == len(Ts) > 16  # more than one chunk
+    for t, s in zip(together, alone):
+        assert (t.source, t.violate, t.agree, t.colour) == (s.source, s.violate, s.agree, s.colour)
+        np.testing.assert_array_equal(t.T_b_a, s.T_b_a)
+    # and the hypotheses differ, so a mix-up would show
+    assert alone[9].violate < 0.05 < alone[-1].violate
+    assert len({h.agree for h in alone}) > 10
 
 
 def test_auto_says_which_sequences_are_ambiguous(

@@ -24,9 +24,10 @@ from enroll.align.auto import (
     center_frame,
     fits_modulo,
     merged_model,
+    prepare_all,
     propose_symmetry,
 )
-from enroll.align.registration import Prepared, Registration, RegistrationConfig, prepare, refine
+from enroll.align.registration import Prepared, Registration, RegistrationConfig, refine
 from enroll.align.state import AlignmentState, SequenceFit, restore
 from enroll.align.symmetry import principal_frame
 from enroll.align.views import SequenceData, load_object
@@ -120,10 +121,9 @@ class AlignApp:
             self.server.stop()
 
     def prepared(self) -> dict[str, Prepared]:
-        if len(self._prepared) < len(self.data):
-            for d in self.data:
-                if d.name not in self._prepared:
-                    self._prepared[d.name] = prepare(d, self.config)
+        missing = [d for d in self.data if d.name not in self._prepared]
+        if missing:
+            self._prepared.update(prepare_all(missing, self.config))
         return self._prepared
 
     # ---------------------------------------------------------------- scene

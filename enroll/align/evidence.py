@@ -127,16 +127,28 @@ def evidence(
     points_plate: np.ndarray, stack: ViewStack, config: EvidenceConfig = EvidenceConfig()
 ) -> Evidence:
     """Classify (N, 3) points given in the plate frame of the sequence whose views `stack` holds."""
-    n = len(points_plate)
+    return evidence_many(points_plate[None], stack, config)[0]
+
+
+def evidence_many(
+    points_plate: np.ndarray, stack: ViewStack, config: EvidenceConfig = EvidenceConfig()
+) -> list[Evidence]:
+    """`evidence` of K sets of points at once, (K, N, 3) in the stack's plate frame: one
+    projection of all K·N points (the hypotheses a registration scores, the shifts a polish
+    tries), which costs a quarter less than K calls."""
+    k, n = points_plate.shape[:2]
     if n == 0:
-        return Evidence(0.0, 0.0, 1.0, 0)
-    contra, seen, on_surface = _votes(points_plate, stack, config)
-    under = points_plate[:, 2] < -config.plate_tol_m
+        return [Evidence(0.0, 0.0, 1.0, 0)] * k
+    contra, seen, on_surface = (
+        x.reshape(k, n) for x in _votes(points_plate.reshape(-1, 3), stack, config)
+    )
+    under = points_plate[..., 2] < -config.plate_tol_m
     # every view saw the whole object: a point no view sees is not on it
     violate = under | (seen == 0) | (contra > config.violate_frac * np.maximum(seen, 1))
     agree = ~violate & (on_surface > 0)
     hidden = ~violate & ~agree
-    return Evidence(float(agree.mean()), float(hidden.mean()), float(violate.mean()), int(n))
+    g, h, v = agree.mean(1), hidden.mean(1), violate.mean(1)
+    return [Evidence(float(g[i]), float(h[i]), float(v[i]), int(n)) for i in range(k)]
 
 
 def refuted(
@@ -159,16 +171,19 @@ def refuted(
 
 
 def pair_evidence(
-    T_b_a: np.ndarray,
+    Ts_b_a: np.ndarray,
     points_a: np.ndarray,
     stack_a: ViewStack,
     points_b: np.ndarray,
     stack_b: ViewStack,
     config: EvidenceConfig = EvidenceConfig(),
-) -> tuple[Evidence, Evidence]:
-    """(a's points in b's views, b's points in a's views) under T_b_a (a's plate frame in b's)."""
+) -> list[tuple[Evidence, Evidence]]:
+    """Per hypothesis of (K, 4, 4) Ts_b_a (a's plate frame in b's): (a's (N, 3) points in b's
+    views, b's (M, 3) points in a's views)."""
     from enroll.geometry import inv_T
 
-    e_ab = evidence(transform_points(T_b_a, points_a), stack_b, config)
-    e_ba = evidence(transform_points(inv_T(T_b_a), points_b), stack_a, config)
-    return e_ab, e_ba
+    e_ab = evidence_many(np.stack([transform_points(T, points_a) for T in Ts_b_a]), stack_b, config)
+    e_ba = evidence_many(
+        np.stack([transform_points(inv_T(T), points_b) for T in Ts_b_a]), stack_a, config
+    )
+    return list(zip(e_ab, e_ba))

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -413,16 +414,47 @@ def score(
     fitness: float = 0.0,
     rmse: float = 0.0,
 ) -> Hypothesis:
-    e_ab, e_ba = pair_evidence(T_b_a, a.score_pts, a.stack, b.score_pts, b.stack, config.evidence)
-    return Hypothesis(
-        T_b_a,
-        0.5 * (e_ab.violate + e_ba.violate),
-        0.5 * (e_ab.agree + e_ba.agree),
-        fitness,
-        rmse,
-        source,
-        _colour_agreement(T_b_a, a, b, config),
-    )
+    """T_b_a (4, 4) scored by the views and the print (`Hypothesis`)."""
+    return score_many(T_b_a[None], a, b, config, source, [fitness], [rmse])[0]
+
+
+# hypotheses scored in one pass at most: (V, chunk · score_points) arrays of a few MB
+_SCORE_CHUNK = 16
+
+
+def score_many(
+    Ts_b_a: np.ndarray,
+    a: Prepared,
+    b: Prepared,
+    config: RegistrationConfig,
+    source: str | Sequence[str],
+    fitness: Sequence[float] | None = None,
+    rmse: Sequence[float] | None = None,
+) -> list[Hypothesis]:
+    """`score` of (K, 4, 4) hypotheses, projected into the views in chunks of a few (a
+    quarter cheaper than one at a time); `source`: one name for all, or one each."""
+    k = len(Ts_b_a)
+    names = [source] * k if isinstance(source, str) else list(source)
+    fits = list(fitness) if fitness is not None else [0.0] * k
+    rmses = list(rmse) if rmse is not None else [0.0] * k
+    out: list[Hypothesis] = []
+    for i in range(0, k, _SCORE_CHUNK):
+        Ts = Ts_b_a[i : i + _SCORE_CHUNK]
+        evs = pair_evidence(Ts, a.score_pts, a.stack, b.score_pts, b.stack, config.evidence)
+        colours = _colour_agreement(Ts, a, b, config)
+        for j, ((e_ab, e_ba), c) in enumerate(zip(evs, colours)):
+            out.append(
+                Hypothesis(
+                    Ts[j].copy(),
+                    0.5 * (e_ab.violate + e_ba.violate),
+                    0.5 * (e_ab.agree + e_ba.agree),
+                    fits[i + j],
+                    rmses[i + j],
+                    names[i + j],
+                    c,
+                )
+            )
+    return out
 
 
 def _chroma(rgb: np.ndarray) -> np.ndarray:
@@ -431,23 +463,31 @@ def _chroma(rgb: np.ndarray) -> np.ndarray:
 
 
 def _colour_agreement(
-    T_b_a: np.ndarray, a: Prepared, b: Prepared, config: RegistrationConfig
-) -> float:
-    """Share of a's score points lying on b's surface (within the coarse voxel) whose
-    chromaticity matches b's there (within `colour_tol`); 0 when none lie on it. Tells a
-    geometric near-symmetry (a pouch turned end for end) from the truth.
+    Ts_b_a: np.ndarray, a: Prepared, b: Prepared, config: RegistrationConfig
+) -> list[float]:
+    """Per hypothesis of (K, 4, 4) Ts_b_a: the share of a's score points lying on b's surface
+    (within the coarse voxel) whose chromaticity matches b's there (within `colour_tol`); 0
+    when fewer than 10 lie on it. Tells a geometric near-symmetry (a pouch turned end for end)
+    from the truth.
 
     Chromaticity only: the lamp stays put while the plate turns, so a point's brightness is
     mostly how its face is turned to the lamp, which each resting pose changes. Compared with
     brightness, up-facing faces of one sequence matched up-facing faces of the other, which
     favoured answers keeping the same side up (a grey pybullet blob turned end for end
     "matched" 0.62 against 0.23 at the truth); chromaticity gives such an object no say."""
-    p = transform_points(T_b_a, a.score_pts)
+    p = np.concatenate([transform_points(T, a.score_pts) for T in Ts_b_a])
     d, idx = b.tree_coarse.query(p, distance_upper_bound=config.coarse_voxel_m)
-    ok = np.isfinite(d)
-    if ok.sum() < 10:
-        return 0.0
-    return float(np.mean(chroma_match(a.score_rgb[ok], b.coarse_rgb[idx[ok]], config.colour_tol)))
+    n = len(a.score_pts)
+    out = []
+    for i in range(len(Ts_b_a)):
+        ok = np.isfinite(d[i * n : (i + 1) * n])
+        if ok.sum() < 10:
+            out.append(0.0)
+            continue
+        near = idx[i * n : (i + 1) * n][ok]
+        match = chroma_match(a.score_rgb[ok], b.coarse_rgb[near], config.colour_tol)
+        out.append(float(np.mean(match)))
+    return out
 
 
 def chroma_match(chroma_a: np.ndarray, chroma_b: np.ndarray, tol: float) -> np.ndarray:
@@ -512,9 +552,8 @@ def polish(
     T = h.T_b_a
     for _ in range(config.polish_sweeps):
         for e in np.eye(3):
-            v = np.array(
-                [score(make_T(np.eye(3), o * e) @ T, a, b, config, h.source).views for o in offs]
-            )
+            shifted = np.stack([make_T(np.eye(3), o * e) @ T for o in offs])
+            v = np.array([s.views for s in score_many(shifted, a, b, config, h.source)])
             lo, hi = best_run(v, config.polish_tol)
             T = make_T(np.eye(3), 0.5 * (offs[lo] + offs[hi]) * e) @ T
     best = score(T, a, b, config, h.source)
@@ -674,7 +713,6 @@ def register(
 ) -> Registration:
     """Register sequence a onto b (see the module doc)."""
     t0 = time.perf_counter()
-    scored = []
     converged: list[np.ndarray] = []
     rng = np.random.default_rng(1)
     sub = rng.choice(len(a.coarse), min(len(a.coarse), config.icp_coarse_points), replace=False)
@@ -697,12 +735,21 @@ def register(
         config.plate,
         point_weight=config.icp_point_weight,
     )
-    for (source, _), T, fit, rmse in zip(starts, Ts, fits, rmses):
+    keep = []
+    for i, T in enumerate(Ts):
         # many starts converge to one answer: score each answer once
-        if _near_any(T, converged, a.center, config.same_deg, config.same_m):
-            continue
-        converged.append(T)
-        scored.append(score(T, a, b, config, source, float(fit), float(rmse)))
+        if not _near_any(T, converged, a.center, config.same_deg, config.same_m):
+            converged.append(T)
+            keep.append(i)
+    scored = score_many(
+        Ts[keep],
+        a,
+        b,
+        config,
+        [starts[i][0] for i in keep],
+        [float(fits[i]) for i in keep],
+        [float(rmses[i]) for i in keep],
+    )
     scored.sort(key=lambda h: -h.score)
     apart = (config.distinct_deg, config.distinct_m)
     distinct: list[Hypothesis] = []

@@ -18,6 +18,7 @@ sixty see the background a pixel past the edge, do not; a handle turned into the
 from __future__ import annotations
 
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -243,9 +244,9 @@ def detect(
     # an axis the turned model cannot pull back (a cylinder slides along its own axis)
     lo, hi = np.percentile((p - c) @ U, [0.5, 99.5], axis=0)
     c = c + U @ (0.5 * (lo + hi))
-    cands: list[Candidate] = []
-    found: list[tuple[int, str]] = []  # (axis index, kind)
-    for k in range(3):
+
+    def test_axis(k: int) -> tuple[list[Candidate], list[tuple[int, str]]]:
+        """The candidates about principal axis k, and those that passed as (k, kind)."""
         a, ck = _refine_axis(U[:, k], c, p, n, tree, config)
         cont, worst = True, 0.0
         for deg in CONTINUOUS_TEST_DEG:
@@ -254,14 +255,21 @@ def detect(
             worst = max(worst, r)
             if not ok:
                 break
-        cands.append(Candidate(tuple(float(x) for x in a), "continuous", worst, cont))
-        if cont:
-            found.append((k, "continuous"))
+        cands = [Candidate(tuple(float(x) for x in a), "continuous", worst, cont)]
+        found = [(k, "continuous")] if cont else []
         for order in ORDERS:
             r, ok = _test(rot_axis(a, 2 * np.pi / order), ck, p, tree, config, rgb, base)
             cands.append(Candidate(tuple(float(x) for x in a), str(order), r, ok))
             if ok and not cont:
                 found.append((k, str(order)))
+        return cands, found
+
+    # the three axes in two threads: the k-d tree queries and the ICP's arithmetic release
+    # the GIL (the detection took a fifth of `enroll align --auto`)
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        per_axis = list(pool.map(test_axis, range(3)))
+    cands = [cand for cs, _ in per_axis for cand in cs]
+    found = [f for _, fs in per_axis for f in fs]
 
     # the object frame: z along the strongest axis
     def strength(f: tuple[int, str]) -> int:

@@ -9,17 +9,20 @@ full resolution.
 from __future__ import annotations
 
 import logging
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
 
 from enroll.clouds import CLOUD_FILE, read_cloud
-from enroll.dataset import ObjectDir, SequenceDir
+from enroll.dataset import ObjectDir, SequenceDir, ViewRecord
 from enroll.errors import EnrollError
 from enroll.geometry import T_cam_plate
 
 log = logging.getLogger(__name__)
+
+LOAD_THREADS = 2
 
 
 @dataclass(frozen=True)
@@ -88,13 +91,16 @@ def load_sequence(
     if max_views is not None and len(views) > max_views:
         pick = np.linspace(0, len(views) - 1, max_views).round().astype(int)
         views = tuple(views[i] for i in pick)
-    out = []
-    for v in views:
-        depth = seq.load_depth(v)[::stride, ::stride].astype(np.float32) * np.float32(
-            rec.camera.depth_scale
-        )
+    scale = np.float32(rec.camera.depth_scale)
+
+    def reduced(v: ViewRecord) -> ViewData:
+        depth = seq.load_depth(v)[::stride, ::stride].astype(np.float32) * scale
         mask = seq.load_mask(v)[::stride, ::stride]
-        out.append(ViewData(K, T_cam_plate(T, v.angle_rad), mask, depth))
+        return ViewData(K, T_cam_plate(T, v.angle_rad), mask, depth)
+
+    # OpenCV decodes the PNGs without the GIL: two threads take half the time
+    with ThreadPoolExecutor(max_workers=LOAD_THREADS) as pool:
+        out = list(pool.map(reduced, views))
     return SequenceData(
         seq.path.name,
         np.asarray(pcd.points, np.float64),
