@@ -2,7 +2,7 @@
 
     python benchmarks/bench_align.py [--objects epsom_salts,...] [--models PATH[:SCALE],...]
                                      [--symmetry NAME=SPEC ...] [--views 20] [--root DIR]
-                                     [--repeat N]
+                                     [--repeat N] [--camera-distance M] [--seed N]
 
 Per object: calibrate the mock rig (once per root), capture three resting poses (`enroll
 capture` on the mock rig; --models simulates a textured mesh you did not design, scaled by
@@ -22,12 +22,15 @@ save included), the registration's part of it (wall and CPU: features, hypothese
 ICP of both sequences) and Refine (ICP)'s median time on one sequence (wall, and CPU in brackets:
 on a shared machine the wall time also counts other processes). --repeat N runs the automatic
 alignment N times per object and prints the fastest (the answers are the same every time; a
-shared machine's noise only ever adds time).
+shared machine's noise only ever adds time). --camera-distance M stands the simulated camera M
+metres from the point it looks at on the plate's axis, instead of 0.55 (a root is calibrated
+once, with its first run's distance); --seed N simulates another rig and other placements.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import tempfile
 import time
 from pathlib import Path
@@ -99,6 +102,8 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=20)
     ap.add_argument("--root", type=Path, default=None)
     ap.add_argument("--repeat", type=int, default=1)
+    ap.add_argument("--camera-distance", type=float, default=None, metavar="M")
+    ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     true_symmetry = dict(TRUE_SYMMETRY)
     for item in args.symmetry:
@@ -108,9 +113,8 @@ def main() -> None:
         true_symmetry[name] = spec
     tmp = tempfile.TemporaryDirectory()
     root = args.root or Path(tmp.name)
-    run_calibration(RigOptions(backend="mock"), root, quiet) if not (
-        root / "rig.json"
-    ).exists() else None
+    rig = RigOptions(backend="mock", camera_distance=args.camera_distance, seed=args.seed)
+    run_calibration(rig, root, quiet) if not (root / "rig.json").exists() else None
     jobs: list[tuple[str, Path | None]] = [(n, None) for n in args.objects.split(",") if n]
     for m in filter(None, args.models.split(",")):
         jobs.append(scaled_model(m, root / "models"))
@@ -124,7 +128,7 @@ def main() -> None:
         obj = ObjectDir(root, name)
         if len(obj.sequences()) < 3:
             run_capture(
-                RigOptions(backend="mock", model=model),
+                dataclasses.replace(rig, model=model),
                 CaptureConfig(object=name, root=root, sequences=3, views=args.views),
                 quiet,
             )

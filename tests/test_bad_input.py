@@ -136,6 +136,8 @@ def test_info_does_not_call_a_broken_rig_json_calibrated(
         (["--gear-ratio", "0"], "--gear-ratio"),
         (["--depth-median", "0"], "--depth-median"),
         (["--baudrate", "0"], "--baudrate"),
+        (["--camera-distance", "0.1"], "--camera-distance"),
+        (["--camera-distance", "3"], "--camera-distance"),
     ],
 )
 def test_bad_rig_options_are_one_line(

@@ -9,6 +9,7 @@ import pytest
 
 from enroll.calib import CalibConfig, CalibrationError, calibrate, load_rig, write_rig
 from enroll.devices.mock import MockRigConfig, make_mock_rig
+from enroll.devices.select import RigOptions, make_rig
 from enroll.geometry import inv_T
 
 
@@ -48,3 +49,19 @@ def test_rig_file_belongs_to_the_mock_camera(calibrated: tuple, tmp_path: Path) 
     other = make_mock_rig(MockRigConfig(seed=8)).camera.describe()
     with pytest.raises(CalibrationError, match="serial"):
         load_rig(tmp_path, other, intr)
+    # the same camera stood nearer: its calibration no longer holds
+    moved = make_mock_rig(MockRigConfig(seed=7, camera_distance_m=0.35)).camera.describe()
+    with pytest.raises(CalibrationError, match="another camera"):
+        load_rig(tmp_path, moved, intr)
+
+
+def test_the_camera_stands_where_the_rig_options_put_it() -> None:
+    look_at = np.array([0.0, 0.0, MockRigConfig().camera_target_height_m])
+    for d in (None, 0.35, 0.8):
+        rig = make_rig(RigOptions(backend="mock", camera_distance=d), lambda _m: None)
+        with rig:
+            rig.camera.read()
+            T_cam_table = rig.camera.ground_truth().T_cam_table  # type: ignore[attr-defined]
+        centre = inv_T(T_cam_table)[:3, 3]  # the camera in the table frame
+        want = MockRigConfig().camera_distance_m if d is None else d
+        assert abs(np.linalg.norm(centre - look_at) - want) < 1e-6

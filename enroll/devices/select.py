@@ -18,6 +18,10 @@ Backend = Literal["auto", "real", "mock"]
 # longer fits comfortably in memory.
 MIN_IMAGE_SIDE = 32
 MAX_IMAGE_SIDE = 8192
+# The simulated camera's distance, within the SR300's depth range (0.2-1.5 m): nearest a
+# little beyond 0.2 m, as an object's near side stands nearer than the point looked at
+MIN_CAMERA_DISTANCE_M = 0.25
+MAX_CAMERA_DISTANCE_M = 1.5
 
 
 @dataclass(frozen=True)
@@ -62,6 +66,8 @@ class RigOptions:
     """Mock rig: image width in pixels."""
     height: int = 480
     """Mock rig: image height in pixels."""
+    camera_distance: float | None = None
+    """Mock rig: metres from the camera to the point on the turntable's axis it looks at (default 0.55, where the demo objects fit; nearer for an object a few cm across). Calibrate again after changing it."""
 
     def __post_init__(self) -> None:
         # Checked here, before any device or renderer sees them, so a typo is one line.
@@ -78,6 +84,14 @@ class RigOptions:
             raise InvalidInputError(f"--servo-id must be between 0 and 252, got {self.servo_id}")
         if not self.gear_ratio > 0:
             raise InvalidInputError(f"--gear-ratio must be positive, got {self.gear_ratio}")
+        if self.camera_distance is not None and not (
+            MIN_CAMERA_DISTANCE_M <= self.camera_distance <= MAX_CAMERA_DISTANCE_M
+        ):
+            raise InvalidInputError(
+                f"--camera-distance must be between {MIN_CAMERA_DISTANCE_M} and "
+                f"{MAX_CAMERA_DISTANCE_M} m (the SR300 measures depth from 0.2 to 1.5 m), "
+                f"got {self.camera_distance}"
+            )
         if self.depth_median < 1:
             raise InvalidInputError(f"--depth-median must be at least 1, got {self.depth_median}")
 
@@ -120,8 +134,11 @@ def _mock_rig(opts: RigOptions, object_name: str) -> Rig:
     base = MockRigConfig().intrinsics
     f = base.fy * opts.height / base.height
     intr = Intrinsics(opts.width, opts.height, f, f, (opts.width - 1) / 2, (opts.height - 1) / 2)
+    placed = {} if opts.camera_distance is None else {"camera_distance_m": opts.camera_distance}
     return make_mock_rig(
-        MockRigConfig(object=object_name, model=opts.model, seed=opts.seed, intrinsics=intr)
+        MockRigConfig(
+            object=object_name, model=opts.model, seed=opts.seed, intrinsics=intr, **placed
+        )
     )
 
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 
 from enroll.devices.base import GroundTruth, RGBDFrame
+from enroll.devices.mock.config import CAMERA_DISTANCE_M
 from enroll.devices.mock.world import MockWorld
 from enroll.errors import DeviceDisconnectedError, DeviceError
 
@@ -88,7 +89,11 @@ class MockCamera:
         return {
             "backend": "mock",
             "model": "simulated SR300",
-            "serial": f"mock-{cfg.seed}",
+            # moved, the camera needs calibrating again: say so through the serial, which
+            # rig.json checks (a real camera cannot tell it was moved)
+            "serial": f"mock-{cfg.seed}"
+            if cfg.camera_distance_m == CAMERA_DISTANCE_M
+            else f"mock-{cfg.seed}-at-{cfg.camera_distance_m:g}m",
             "firmware": "sim",
             "seed": str(cfg.seed),
             "object": self.world.object_name,

@@ -17,6 +17,9 @@ SR300_DEPTH_640x480 = Intrinsics(width=640, height=480, fx=473.0, fy=473.0, cx=3
 # corners of 640x480). A real SR300 reports no colour distortion through librealsense (its colour
 # stream's coefficients are all 0), so the simulated SR300 has none unless asked for this.
 COLOR_LENS_DISTORTION = (-0.055, 0.065, 3e-4, -2e-4, 0.0)
+# Where the simulated camera stands from the point it looks at: the demo objects (up to a 26 cm
+# roll standing) fit in view. An object a few centimetres across wants it nearer.
+CAMERA_DISTANCE_M = 0.55
 
 
 @dataclass(frozen=True)
@@ -62,7 +65,7 @@ class MockRigConfig:
     intrinsics: Intrinsics = SR300_COLOR_640x480
     depth_scale: float = 0.000125
     noise: bool = True
-    camera_distance_m: float = 0.55
+    camera_distance_m: float = CAMERA_DISTANCE_M
     camera_elevation_deg: float = 35.0
     camera_target_height_m: float = 0.08
     encoder_noise_rad: float = 0.0001
