@@ -313,15 +313,15 @@ def test_point_rows_hold_a_flat_object_in_its_plane() -> None:
 def test_colour_compares_chromaticity_not_brightness() -> None:
     """The lamp stays put while the plate turns, so one grey face is brighter in the resting
     pose that turns it up: that must still match, while a hue change of the print must not."""
-    from enroll.align.registration import _chroma, chroma_match
+    from enroll.align.registration import chroma, chroma_match
 
     grey_up = np.array([[0.80, 0.80, 0.80]])
     grey_side = np.array([[0.35, 0.35, 0.35]])  # the same paint, turned away from the lamp
     red, orange = np.array([[0.70, 0.20, 0.20]]), np.array([[0.70, 0.45, 0.15]])
     tol = 0.05
-    assert chroma_match(_chroma(grey_up), _chroma(grey_side), tol).all()
-    assert not chroma_match(_chroma(red), _chroma(orange), tol).any()
-    assert not chroma_match(_chroma(grey_up), _chroma(red), tol).any()
+    assert chroma_match(chroma(grey_up), chroma(grey_side), tol).all()
+    assert not chroma_match(chroma(red), chroma(orange), tol).any()
+    assert not chroma_match(chroma(grey_up), chroma(red), tol).any()
 
 
 def test_evidence_refutes_points_outside_the_mask_low_over_the_plate() -> None:
@@ -498,12 +498,12 @@ def _prepared_from(points: np.ndarray, normals: np.ndarray, plate_z: float):
     from scipy.spatial import cKDTree
 
     from enroll.align.grid import NearestGrid
-    from enroll.align.registration import Prepared, _chroma
+    from enroll.align.registration import Prepared, chroma
     from enroll.align.views import ViewData
 
     K, T = _looking_down(0.5, size_px=80, f_px=200.0)
     view = ViewData(K, T, np.ones((80, 80), bool), np.zeros((80, 80), np.float32))
-    grey = _chroma(np.full((len(points), 3), 0.5))
+    grey = chroma(np.full((len(points), 3), 0.5))
     tree = cKDTree(points)
     return Prepared(
         points, normals, points, normals, None, points.mean(0), np.eye(3), points, grey,

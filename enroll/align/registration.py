@@ -179,7 +179,7 @@ def prepare(seq: SequenceData, config: RegistrationConfig = RegistrationConfig()
         U[:, 2] = -U[:, 2]
     rng = np.random.default_rng(0)
     pick = rng.choice(len(cp), min(config.score_points, len(cp)), replace=False)
-    rgb = _chroma(np.asarray(c.colors))
+    rgb = chroma(np.asarray(c.colors))
     tree = cKDTree(cp)
     return Prepared(
         cp,
@@ -457,7 +457,7 @@ def score_many(
     return out
 
 
-def _chroma(rgb: np.ndarray) -> np.ndarray:
+def chroma(rgb: np.ndarray) -> np.ndarray:
     """(N, 3) colours as chromaticity (each row summing to 1; near-black rows damped)."""
     return rgb / np.maximum(rgb.sum(1, keepdims=True), 0.05)
 
@@ -491,7 +491,7 @@ def _colour_agreement(
 
 
 def chroma_match(chroma_a: np.ndarray, chroma_b: np.ndarray, tol: float) -> np.ndarray:
-    """(N,) bool: rows of two (N, 3) chromaticity arrays (`_chroma`) within tol of each other."""
+    """(N,) bool: rows of two (N, 3) chromaticity arrays (`chroma`) within tol of each other."""
     return np.linalg.norm(chroma_a - chroma_b, axis=1) < tol
 
 

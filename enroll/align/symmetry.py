@@ -25,6 +25,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from enroll.align.icp import robust_icp
+from enroll.align.registration import chroma, chroma_match
 from enroll.geometry import make_T, rot_axis, rotation_angle, transform_points
 from enroll.symmetry import SymmetrySpec
 
@@ -115,12 +116,7 @@ def _colour_match(T: np.ndarray, p: np.ndarray, rgb: np.ndarray, model: _Model) 
     label breaks a shape's symmetry: a turn that fits the shape but not the print is none)."""
     _, idx = model.tree.query(transform_points(T, p))
     # chromaticity: each side of the model was lit differently in its own sequence
-    a, b = _chroma(rgb), _chroma(model.colors[idx])
-    return float(np.mean(np.linalg.norm(a - b, axis=1) < 0.06))
-
-
-def _chroma(rgb: np.ndarray) -> np.ndarray:
-    return rgb / np.maximum(rgb.sum(1, keepdims=True), 0.05)
+    return float(np.mean(chroma_match(chroma(rgb), chroma(model.colors[idx]), 0.06)))
 
 
 def _residual(T: np.ndarray, p: np.ndarray, model: _Model) -> tuple[float, float]:
