@@ -17,7 +17,9 @@ Columns: rotation error (deg), translation error at the object's centre (mm), ma
 distinct runner-up, how far the surface moves off itself under the error (99th percentile
 of each surface point's distance to the nearest surface point, mm: small when the error is a
 turn the shape itself cannot tell from the truth, as for a near-symmetric mesh), the
-symmetry detected; then Auto-align's time (wall and CPU, load and
+symmetry detected, the loop (deg: the two sequences registered onto each other miss where
+their poses put them by this much, modulo that symmetry; `enroll.align.auto.loop_closure`,
+which the CLI warns of over LOOP_WARN_DEG); then Auto-align's time (wall and CPU, load and
 save included), the registration's part of it (wall and CPU: features, hypotheses, scoring,
 ICP of both sequences) and Refine (ICP)'s median time on one sequence (wall, and CPU in brackets:
 on a shared machine the wall time also counts other processes). --repeat N runs the automatic
@@ -121,7 +123,8 @@ def main() -> None:
     print(f"3 sequences x {args.views} views at 640x480 per object; errors relative to seq_000")
     print(
         f"{'object':<16} {'seq':<8} {'rot deg':>7} {'mm':>6} {'surf mm':>7} {'margin':>7}  "
-        f"{'detected':<18} {'auto s':>6} {'cpu s':>6} {'reg s (cpu)':>11} {'refine ms (cpu)':>15}"
+        f"{'detected':<18} {'loop':>5} {'auto s':>6} {'cpu s':>6} {'reg s (cpu)':>11} "
+        f"{'refine ms (cpu)':>15}"
     )
     worst_rot, worst_mm = 0.0, 0.0
     for name, model in jobs:
@@ -173,7 +176,8 @@ def main() -> None:
             surf = surface_offset_mm(truth[ref] @ T_ref_n @ inv_T(truth[n]), surface, tree)
             worst_rot, worst_mm = max(worst_rot, e.rot_deg), max(worst_mm, e.trans_mm)
             extra = (
-                f"{r.state.snapshot.symmetry.describe():<18} {wall:>6.2f} {cpu:>6.2f} "
+                f"{r.state.snapshot.symmetry.describe():<18} "
+                f"{max((lp.deg for lp in r.loops), default=0.0):>5.2f} {wall:>6.2f} {cpu:>6.2f} "
                 f"{r.register_seconds:>4.2f} ({r.register_cpu_seconds:.2f}) "
                 f"{np.median(times) * 1e3:>5.0f} ({np.median(cpu_times) * 1e3:.0f})"
                 if first

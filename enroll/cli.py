@@ -481,7 +481,7 @@ class Align:
 
         obj = ObjectDir(self.root, self.object)
         if self.auto:
-            from enroll.align.auto import ambiguous, run_auto
+            from enroll.align.auto import LOOP_WARN_DEG, ambiguous, run_auto
 
             r = run_auto(obj, self.symmetry)
             t = Table("sequence", "fitness", "RMSE mm", "margin", "hypothesis")
@@ -503,6 +503,15 @@ class Align:
                     f"apart. Check it in the browser (enroll align --object {self.object}) and "
                     "step through the close hypotheses."
                 )
+            for loop in r.loops:
+                if loop.deg > LOOP_WARN_DEG:
+                    out.print(
+                        f"[yellow]![/yellow] {loop.a} and {loop.b} disagree by {loop.deg:.1f}°: "
+                        f"registered onto each other they do not land where their poses put "
+                        f"them, so one is off by about that much. Check them in the browser "
+                        f"(enroll align --object {self.object}); an object a few cm across "
+                        "may need the camera nearer (README)."
+                    )
             out.print(f"symmetry: {r.state.snapshot.symmetry.describe()}")
             out.print(f"[green]✓[/green] {obj.path / 'alignment.json'}  ({r.seconds:.1f} s)")
             return

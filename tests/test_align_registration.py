@@ -126,6 +126,38 @@ def test_auto_says_which_sequences_are_ambiguous(
     assert f"enroll align --object {epsom.path.name}" in out
 
 
+def test_the_loop_closes_on_right_poses_and_opens_by_a_turn_of_one(
+    epsom: ObjectDir,  # noqa: F811
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Registered onto each other, two sequences land where their poses put them when those
+    are right; one pose turned by 5° opens the loop by about as much, and the CLI says so."""
+    import enroll.align.auto as auto
+    from enroll.align.state import SequenceFit
+    from enroll.cli import main
+    from enroll.geometry import transform_points
+
+    r = run_auto(epsom, save=False)
+    assert [(lp.a, lp.b) for lp in r.loops] == [("seq_001", "seq_002")]
+    assert r.loops[0].deg < auto.LOOP_WARN_DEG / 2
+    P = auto.prepare_all(load_object(epsom))
+    st = r.state
+    T = st.T_ref("seq_002")
+    c = transform_points(T, P["seq_002"].center[None])[0]
+    for axis in ([1.0, 0.0, 0.0], [0.0, 0.0, 1.0]):
+        R = rot_axis(axis, np.radians(5.0))
+        st.set_pose("seq_002", make_T(R, c - R @ c) @ T, SequenceFit())
+        (loop,) = auto.loop_closure(P, st)
+        assert 3.5 < loop.deg < 6.5, (axis, loop)
+    argv = ["align", "--object", epsom.path.name, "--root", str(epsom.path.parent), "--auto"]
+    assert main(argv) == 0
+    assert "disagree" not in capsys.readouterr().out
+    monkeypatch.setattr(auto, "LOOP_WARN_DEG", 0.0)
+    assert main(argv) == 0
+    assert "seq_001 and seq_002 disagree by" in capsys.readouterr().out
+
+
 def test_auto_writes_alignment_and_model_meeting_the_bar(epsom: ObjectDir) -> None:  # noqa: F811
     r = run_auto(epsom)
     rec = read_alignment_file(epsom.path / "alignment.json")

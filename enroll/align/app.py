@@ -19,10 +19,12 @@ import numpy as np
 import viser
 
 from enroll.align.auto import (
+    LOOP_WARN_DEG,
     ambiguous,
     auto_align,
     center_frame,
     fits_modulo,
+    loop_closure,
     merged_model,
     prepare_all,
     propose_symmetry,
@@ -281,6 +283,9 @@ class AlignApp:
         close = ambiguous(fits_modulo(regs, self.state))
         if close:
             text += f" (ambiguous: {', '.join(close)}; step through the close hypotheses)"
+        for loop in loop_closure(self.prepared(), self.state, self.config):
+            if loop.deg > LOOP_WARN_DEG:
+                text += f"; {loop.a} and {loop.b} disagree by {loop.deg:.1f}°: one is off"
         self._say(text)
 
     def _refine(self) -> None:

@@ -14,7 +14,14 @@ import numpy as np
 import open3d as o3d
 
 from enroll.align.evidence import EvidenceConfig, ViewStack, refuted
-from enroll.align.registration import Prepared, Registration, RegistrationConfig, prepare, register
+from enroll.align.registration import (
+    Prepared,
+    Registration,
+    RegistrationConfig,
+    prepare,
+    refine,
+    register,
+)
 from enroll.align.state import AlignmentState, SequenceFit
 from enroll.align.symmetry import Detection, Refuted, detect
 from enroll.align.views import SequenceData, load_object
@@ -34,11 +41,32 @@ log = logging.getLogger(__name__)
 AMBIGUOUS_MARGIN = 0.03
 
 
+# Two sequences registered onto the reference, registered onto each other as well, should
+# land where their poses put them. Measured with benchmarks/bench_align.py (its loop column):
+# on the 7 demo objects and 11 meshes whose answers met the bar the loop closed within 0.1-1.5°
+# modulo the symmetry found, save a jenga block (2.7°; one sequence 1.7° off) and a wheel
+# whose round symmetry was found as z:6 (3.0°). Of 7 runs with an answer off the bar it opened
+# by 2.5-9.2° on 5 (1.4° and 2.1° on the others), among them a thin leg 2.9° and 3.4° off
+# whose margins (0.17, 0.11) had called it sure.
+LOOP_WARN_DEG = 2.5
+
+
+@dataclass(frozen=True)
+class Loop:
+    """Sequences a and b (neither the reference), a registered onto b from where their poses
+    put it: `deg`, the turn (modulo the symmetry) by which that misses a's pose."""
+
+    a: str
+    b: str
+    deg: float
+
+
 @dataclass(frozen=True)
 class AutoResult:
     """registrations: sequence name -> Registration (the reference has none). detection: the
     symmetry proposal (None when the spec was given). seconds: register (features, hypotheses,
-    scoring and ICP of every sequence; wall and CPU of all threads), total (wall)."""
+    scoring and ICP of every sequence; wall and CPU of all threads), total (wall). loops: how
+    well the poses agree with each other (`loop_closure`)."""
 
     state: AlignmentState
     registrations: dict[str, Registration]
@@ -46,6 +74,7 @@ class AutoResult:
     register_seconds: float
     seconds: float
     register_cpu_seconds: float = 0.0
+    loops: tuple[Loop, ...] = ()
 
 
 def merged_model(
@@ -174,6 +203,30 @@ def fits_modulo(regs: Mapping[str, Registration], state: AlignmentState) -> dict
     }
 
 
+def loop_closure(
+    prepared: Mapping[str, Prepared],
+    state: AlignmentState,
+    config: RegistrationConfig = RegistrationConfig(),
+) -> tuple[Loop, ...]:
+    """Each pair of consecutive sequences other than the reference, a registered onto b by
+    the fine ICP from T_b_a = inv(T_ref_b) · T_ref_a: where that lands against where the
+    poses put a (deg, modulo the state's symmetry in its object frame). The poses agree when
+    every loop closes; a pose off by a few degrees opens them by as much (the margin cannot
+    see it when the shape offers no distinct runner-up: a thin part turned about its length).
+    Empty with fewer than three sequences."""
+    snap = state.snapshot
+    others = [n for n in state.names if n != state.reference]
+    T_obj_plate = state.T_obj_plate()
+    out = []
+    for a, b in zip(others, others[1:]):
+        T_b_a = inv_T(snap.T_ref[b]) @ snap.T_ref[a]
+        h = refine(prepared[a], prepared[b], T_b_a, config, "loop", gate=False)
+        D = inv_T(T_b_a) @ h.T_b_a  # a's plate frame: identity when the loop closes
+        D_obj = T_obj_plate[a] @ D @ inv_T(T_obj_plate[a])
+        out.append(Loop(a, b, snap.symmetry.distance_deg(np.eye(3), D_obj[:3, :3])))
+    return tuple(out)
+
+
 def run_auto(
     obj: ObjectDir,
     symmetry: str | None = None,
@@ -196,6 +249,7 @@ def run_auto(
     state.set_object_frame(det.T_points_obj)
     state.set_symmetry(spec if spec is not None else det.spec)
     state.set_poses({}, fits_modulo(regs, state))
+    loops = loop_closure(prepared, state, config)
     if save:
         state.save()
         write_model_cloud(obj, Alignment(state.T_obj_plate()))
@@ -208,22 +262,26 @@ def run_auto(
             r.margin,
             r.best.source,
         )
+    for loop in loops:
+        log.info("loop %s -> %s: %.2f deg", loop.a, loop.b, loop.deg)
     return AutoResult(
-        state, regs, det if spec is None else det, t_reg, time.perf_counter() - t0, c_reg
+        state, regs, det if spec is None else det, t_reg, time.perf_counter() - t0, c_reg, loops
     )
 
 
 __all__ = [
     "AMBIGUOUS_MARGIN",
+    "LOOP_WARN_DEG",
     "AutoResult",
+    "Loop",
     "ambiguous",
     "auto_align",
     "center_frame",
     "fits_modulo",
+    "loop_closure",
     "margin_modulo",
     "merged_model",
     "prepare_all",
     "propose_symmetry",
     "run_auto",
-    "transform_points",
 ]
