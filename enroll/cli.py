@@ -505,12 +505,18 @@ class Align:
                 )
             for loop in r.loops:
                 if loop.deg > LOOP_WARN_DEG:
+                    then = (
+                        "the poses now share that error out, so each may still be off by a "
+                        "degree or two"
+                        if loop.shared
+                        else "too far apart to share out: one of them is a wrong answer"
+                    )
                     out.print(
-                        f"[yellow]![/yellow] {loop.a} and {loop.b} disagree by {loop.deg:.1f}°: "
-                        f"registered onto each other they do not land where their poses put "
-                        f"them, so one is off by about that much. Check them in the browser "
-                        f"(enroll align --object {self.object}); an object a few cm across "
-                        "may need the camera nearer (README)."
+                        f"[yellow]![/yellow] {loop.a} and {loop.b} disagreed by {loop.deg:.1f}°: "
+                        f"registered onto each other they did not land where their poses put "
+                        f"them; {then}. Check them in the browser (enroll align --object "
+                        f"{self.object}); an object a few cm across may need the camera nearer "
+                        "(README)."
                     )
             out.print(f"symmetry: {r.state.snapshot.symmetry.describe()}")
             out.print(f"[green]✓[/green] {obj.path / 'alignment.json'}  ({r.seconds:.1f} s)")

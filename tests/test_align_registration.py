@@ -26,7 +26,7 @@ from enroll.clouds import read_alignment
 from enroll.dataset import ObjectDir, write_json
 from enroll.devices.mock import demo_mesh
 from enroll.errors import EnrollError, StorageError
-from enroll.geometry import inv_T, make_T, rot_axis
+from enroll.geometry import inv_T, make_T, rot_axis, rotation_angle
 from enroll.symmetry import SymmetrySpec
 
 BAR_DEG, BAR_MM = 2.0, 3.0
@@ -132,7 +132,10 @@ def test_the_loop_closes_on_right_poses_and_opens_by_a_turn_of_one(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     """Registered onto each other, two sequences land where their poses put them when those
-    are right; one pose turned by 5° opens the loop by about as much, and the CLI says so."""
+    are right; one pose turned by 5° opens the loop by about as much, and the CLI says so.
+    Shared out, the three registrations take a third each: the turned pose comes back two
+    thirds of the way, the other moves a third, the loop is left a third open, and one Undo
+    takes back the change and the sharing together."""
     import enroll.align.auto as auto
     from enroll.align.state import SequenceFit
     from enroll.cli import main
@@ -140,22 +143,36 @@ def test_the_loop_closes_on_right_poses_and_opens_by_a_turn_of_one(
 
     r = run_auto(epsom, save=False)
     assert [(lp.a, lp.b) for lp in r.loops] == [("seq_001", "seq_002")]
-    assert r.loops[0].deg < auto.LOOP_WARN_DEG / 2
+    assert r.loops[0].deg < auto.LOOP_WARN_DEG / 2 and r.loops[0].shared
     P = auto.prepare_all(load_object(epsom))
     st = r.state
-    T = st.T_ref("seq_002")
-    c = transform_points(T, P["seq_002"].center[None])[0]
+    T1, T2 = st.T_ref("seq_001"), st.T_ref("seq_002")
+    c = transform_points(T2, P["seq_002"].center[None])[0]
+
+    def off_deg(name: str, T: np.ndarray) -> float:
+        return float(np.degrees(rotation_angle(st.T_ref(name)[:3, :3] @ T[:3, :3].T)))
+
     for axis in ([1.0, 0.0, 0.0], [0.0, 0.0, 1.0]):
         R = rot_axis(axis, np.radians(5.0))
-        st.set_pose("seq_002", make_T(R, c - R @ c) @ T, SequenceFit())
+        st.set_pose("seq_002", make_T(R, c - R @ c) @ T2, SequenceFit())
         (loop,) = auto.loop_closure(P, st)
-        assert 3.5 < loop.deg < 6.5, (axis, loop)
+        assert 3.5 < loop.deg < 6.5 and not loop.shared, (axis, loop)
+        (loop,) = auto.loop_closure(P, st, share=True)
+        assert loop.shared
+        assert 0.4 * loop.deg < off_deg("seq_002", T2) < 0.9 * loop.deg, axis
+        assert 0.1 * loop.deg < off_deg("seq_001", T1) < 0.6 * loop.deg, axis
+        (after,) = auto.loop_closure(P, st)
+        assert after.deg < 0.6 * loop.deg, (axis, after)
+        assert st.undo()  # the turn and its sharing, at once
+        np.testing.assert_allclose(st.T_ref("seq_002"), T2)
+        np.testing.assert_allclose(st.T_ref("seq_001"), T1)
     argv = ["align", "--object", epsom.path.name, "--root", str(epsom.path.parent), "--auto"]
     assert main(argv) == 0
     assert "disagree" not in capsys.readouterr().out
     monkeypatch.setattr(auto, "LOOP_WARN_DEG", 0.0)
     assert main(argv) == 0
-    assert "seq_001 and seq_002 disagree by" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "seq_001 and seq_002 disagreed by" in out and "share that error out" in out
 
 
 def test_auto_writes_alignment_and_model_meeting_the_bar(epsom: ObjectDir) -> None:  # noqa: F811

@@ -276,6 +276,8 @@ class AlignApp:
             raise EnrollError(f"auto-align failed ({e}); the poses are unchanged") from e
         self._regs.update(regs)
         self._alt_index = {n: 0 for n in regs}
+        # the loop's error shared out as part of this Auto-align (one Undo takes back both)
+        loops = loop_closure(self.prepared(), self.state, self.config, share=True)
         self._sync()
         worst = min(r.margin for r in regs.values())
         text = f"auto-aligned in {time.perf_counter() - t:.1f} s; smallest margin {worst:.3f}"
@@ -283,9 +285,10 @@ class AlignApp:
         close = ambiguous(fits_modulo(regs, self.state))
         if close:
             text += f" (ambiguous: {', '.join(close)}; step through the close hypotheses)"
-        for loop in loop_closure(self.prepared(), self.state, self.config):
+        for loop in loops:
             if loop.deg > LOOP_WARN_DEG:
-                text += f"; {loop.a} and {loop.b} disagree by {loop.deg:.1f}°: one is off"
+                text += f"; {loop.a} and {loop.b} disagreed by {loop.deg:.1f}°"
+                text += " (shared out: check both)" if loop.shared else " (one is wrong)"
         self._say(text)
 
     def _refine(self) -> None:

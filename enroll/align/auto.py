@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
+from scipy.spatial.transform import Rotation
 
 from enroll.align.evidence import EvidenceConfig, ViewStack, refuted
 from enroll.align.registration import (
@@ -27,7 +28,7 @@ from enroll.align.symmetry import Detection, Refuted, detect
 from enroll.align.views import SequenceData, load_object
 from enroll.clouds import Alignment, write_model_cloud
 from enroll.dataset import ObjectDir
-from enroll.geometry import inv_T, make_T, transform_points
+from enroll.geometry import inv_T, make_T, rotation_angle, transform_points
 from enroll.symmetry import SymmetrySpec
 
 log = logging.getLogger(__name__)
@@ -47,18 +48,24 @@ AMBIGUOUS_MARGIN = 0.03
 # modulo the symmetry found, save a jenga block (2.7°; one sequence 1.7° off) and a wheel
 # whose round symmetry was found as z:6 (3.0°). Of 7 runs with an answer off the bar it opened
 # by 2.5-9.2° on 5 (1.4° and 2.1° on the others), among them a thin leg 2.9° and 3.4° off
-# whose margins (0.17, 0.11) had called it sure.
+# whose margins (0.17, 0.11) had called it sure; the error shared out (`loop_closure`), it came
+# to 0.2° and 0.5°.
 LOOP_WARN_DEG = 2.5
+# A loop open by more than this holds a wrong answer (a flip, a twin), not the small errors
+# the three registrations share out: it is reported and the poses are left as they are.
+LOOP_SHARE_MAX_DEG = 10.0
 
 
 @dataclass(frozen=True)
 class Loop:
     """Sequences a and b (neither the reference), a registered onto b from where their poses
-    put it: `deg`, the turn (modulo the symmetry) by which that misses a's pose."""
+    put it: `deg`, the turn (modulo the symmetry) by which that misses a's pose, before any
+    sharing; shared: whether the poses were moved to share the error out (`loop_closure`)."""
 
     a: str
     b: str
     deg: float
+    shared: bool = False
 
 
 @dataclass(frozen=True)
@@ -207,24 +214,58 @@ def loop_closure(
     prepared: Mapping[str, Prepared],
     state: AlignmentState,
     config: RegistrationConfig = RegistrationConfig(),
+    share: bool = False,
 ) -> tuple[Loop, ...]:
     """Each pair of consecutive sequences other than the reference, a registered onto b by
     the fine ICP from T_b_a = inv(T_ref_b) · T_ref_a: where that lands against where the
     poses put a (deg, modulo the state's symmetry in its object frame). The poses agree when
     every loop closes; a pose off by a few degrees opens them by as much (the margin cannot
     see it when the shape offers no distinct runner-up: a thin part turned about its length).
-    Empty with fewer than three sequences."""
+    Empty with fewer than three sequences.
+
+    share: with three sequences (one loop) open by at most LOOP_SHARE_MAX_DEG, the three
+    registrations (a onto the reference, b onto it, a onto b) take a third of the error each,
+    the least-squares poses when the three count alike: a and b each move a third of the way
+    to where the other two registrations put them, as a change to the state's last step (the
+    Auto-align it corrects). open3d's pose graph does not serve: it prunes a loop edge that
+    disagrees as an outlier, and weighted by the clouds' overlap it moved a thin leg from 2.9°
+    and 3.4° off to 4.0° and 5.7°; shared out by thirds it came to 0.2° and 0.5°."""
     snap = state.snapshot
     others = [n for n in state.names if n != state.reference]
     T_obj_plate = state.T_obj_plate()
-    out = []
+
+    def reduced(L: np.ndarray, name: str) -> np.ndarray:
+        """(4, 4) L, a motion in `name`'s plate frame, in its object frame less the symmetry
+        element nearest it (a twin answer is no error)."""
+        L_obj = T_obj_plate[name] @ L @ inv_T(T_obj_plate[name])
+        R = L_obj[:3, :3]
+        G = min(snap.symmetry.candidates_near(R), key=lambda G: rotation_angle(G.T @ R))
+        return L_obj @ make_T(G.T, np.zeros(3))
+
+    out, moved = [], {}
     for a, b in zip(others, others[1:]):
         T_b_a = inv_T(snap.T_ref[b]) @ snap.T_ref[a]
         h = refine(prepared[a], prepared[b], T_b_a, config, "loop", gate=False)
-        D = inv_T(T_b_a) @ h.T_b_a  # a's plate frame: identity when the loop closes
-        D_obj = T_obj_plate[a] @ D @ inv_T(T_obj_plate[a])
-        out.append(Loop(a, b, snap.symmetry.distance_deg(np.eye(3), D_obj[:3, :3])))
+        # where the other two registrations put a (and b), against its own pose
+        L_a = reduced(inv_T(snap.T_ref[a]) @ snap.T_ref[b] @ h.T_b_a, a)
+        L_b = reduced(inv_T(snap.T_ref[b]) @ snap.T_ref[a] @ inv_T(h.T_b_a), b)
+        deg = float(np.degrees(rotation_angle(L_a[:3, :3])))
+        ok = share and len(others) == 2 and deg <= LOOP_SHARE_MAX_DEG
+        if ok:
+            for n, L in ((a, L_a), (b, L_b)):
+                step = inv_T(T_obj_plate[n]) @ _fraction(L, 1.0 / 3.0) @ T_obj_plate[n]
+                moved[n] = snap.T_ref[n] @ step
+        out.append(Loop(a, b, deg, ok))
+    if moved:
+        state.set_poses(moved, {}, amend=True)
     return tuple(out)
+
+
+def _fraction(T: np.ndarray, f: float) -> np.ndarray:
+    """(4, 4) the part f of a small rigid motion T: its rotation vector and translation
+    scaled by f (about the frame's origin; exact to first order in the angle)."""
+    w = Rotation.from_matrix(T[:3, :3]).as_rotvec()
+    return make_T(Rotation.from_rotvec(f * w).as_matrix(), f * T[:3, 3])
 
 
 def run_auto(
@@ -249,7 +290,7 @@ def run_auto(
     state.set_object_frame(det.T_points_obj)
     state.set_symmetry(spec if spec is not None else det.spec)
     state.set_poses({}, fits_modulo(regs, state))
-    loops = loop_closure(prepared, state, config)
+    loops = loop_closure(prepared, state, config, share=True)
     if save:
         state.save()
         write_model_cloud(obj, Alignment(state.T_obj_plate()))
@@ -271,6 +312,7 @@ def run_auto(
 
 __all__ = [
     "AMBIGUOUS_MARGIN",
+    "LOOP_SHARE_MAX_DEG",
     "LOOP_WARN_DEG",
     "AutoResult",
     "Loop",

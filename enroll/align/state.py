@@ -182,10 +182,11 @@ class AlignmentState:
 
     # ---------------------------------------------------------- changing
 
-    def _change(self, new: Snapshot) -> None:
+    def _change(self, new: Snapshot, amend: bool = False) -> None:
         with self._lock:
-            self._undo.append(self._now)
-            del self._undo[:-UNDO_DEPTH]
+            if not (amend and self._undo):
+                self._undo.append(self._now)
+                del self._undo[:-UNDO_DEPTH]
             self._now = new
         self.autosave()
 
@@ -202,8 +203,11 @@ class AlignmentState:
             fits = {**s.fits, name: fit if fit is not None else s.fits[name]}
             self._change(replace(s, T_ref=poses, fits=fits))
 
-    def set_poses(self, poses: dict[str, np.ndarray], fits: dict[str, SequenceFit]) -> None:
-        """Move several sequences as one undoable step (Auto-align)."""
+    def set_poses(
+        self, poses: dict[str, np.ndarray], fits: dict[str, SequenceFit], amend: bool = False
+    ) -> None:
+        """Move several sequences as one undoable step (Auto-align). amend: change the last
+        step instead of adding one (a correction that belongs to it)."""
         with self._lock:
             s = self._now
             new_p = dict(s.T_ref)
@@ -212,7 +216,7 @@ class AlignmentState:
                 if n != self.reference:
                     new_p[n] = np.asarray(T, np.float64).copy()
             new_f.update(fits)
-            self._change(replace(s, T_ref=new_p, fits=new_f))
+            self._change(replace(s, T_ref=new_p, fits=new_f), amend=amend)
 
     def set_object_frame(self, T_ref_obj: np.ndarray) -> None:
         T = np.asarray(T_ref_obj, np.float64)
