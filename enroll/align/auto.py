@@ -51,9 +51,12 @@ AMBIGUOUS_MARGIN = 0.03
 # whose margins (0.17, 0.11) had called it sure; the error shared out (`loop_closure`), it came
 # to 0.2° and 0.5°.
 LOOP_WARN_DEG = 2.5
-# A loop open by more than this holds a wrong answer (a flip, a twin), not the small errors
-# the three registrations share out: it is reported and the poses are left as they are.
+# A loop open by more than this (turn, or shift of the object's origin) holds a wrong answer
+# (a flip, a twin, a slide), not the small errors the three registrations share out: it is
+# reported and the poses are left as they are. As far as hypotheses must lie apart to count
+# as distinct answers (RegistrationConfig.distinct_deg, distinct_m).
 LOOP_SHARE_MAX_DEG = 10.0
+LOOP_SHARE_MAX_M = 0.01
 
 
 @dataclass(frozen=True)
@@ -223,7 +226,7 @@ def loop_closure(
     see it when the shape offers no distinct runner-up: a thin part turned about its length).
     Empty with fewer than three sequences.
 
-    share: with three sequences (one loop) open by at most LOOP_SHARE_MAX_DEG, the three
+    share: with three sequences (one loop) open by at most LOOP_SHARE_MAX_DEG and _M, the three
     registrations (a onto the reference, b onto it, a onto b) take a third of the error each,
     the least-squares poses when the three count alike: a and b each move a third of the way
     to where the other two registrations put them, as a change to the state's last step (the
@@ -250,7 +253,8 @@ def loop_closure(
         L_a = reduced(inv_T(snap.T_ref[a]) @ snap.T_ref[b] @ h.T_b_a, a)
         L_b = reduced(inv_T(snap.T_ref[b]) @ snap.T_ref[a] @ inv_T(h.T_b_a), b)
         deg = float(np.degrees(rotation_angle(L_a[:3, :3])))
-        ok = share and len(others) == 2 and deg <= LOOP_SHARE_MAX_DEG
+        small = deg <= LOOP_SHARE_MAX_DEG and np.linalg.norm(L_a[:3, 3]) <= LOOP_SHARE_MAX_M
+        ok = share and len(others) == 2 and bool(small)
         if ok:
             for n, L in ((a, L_a), (b, L_b)):
                 step = inv_T(T_obj_plate[n]) @ _fraction(L, 1.0 / 3.0) @ T_obj_plate[n]
@@ -313,6 +317,7 @@ def run_auto(
 __all__ = [
     "AMBIGUOUS_MARGIN",
     "LOOP_SHARE_MAX_DEG",
+    "LOOP_SHARE_MAX_M",
     "LOOP_WARN_DEG",
     "AutoResult",
     "Loop",
