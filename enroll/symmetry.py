@@ -121,11 +121,16 @@ class SymmetrySpec:
             theta = 2.0 * np.arctan2(float(q[1:] @ a), q[0])
             yield rot_axis(a, theta) @ G
 
+    def nearest(self, R: np.ndarray) -> np.ndarray:
+        """(3, 3) the group element nearest the rotation R (least angle(Gᵀ R); the first of
+        equals)."""
+        return min(self.candidates_near(R), key=lambda G: rotation_angle(G.T @ R))
+
     def distance_deg(self, R_a: np.ndarray, R_b: np.ndarray) -> float:
         """Angle (degrees) between two orientations of the object, modulo the symmetry:
         min over G of angle(G · R_a, R_b) for R = rotations of the object frame."""
         D = R_b @ R_a.T
-        return float(np.degrees(min(rotation_angle(G.T @ D) for G in self.candidates_near(D))))
+        return float(np.degrees(rotation_angle(self.nearest(D).T @ D)))
 
     # ------------------------------------------------------------ text and JSON
 

@@ -12,7 +12,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
-from scipy.spatial.transform import Rotation
 
 from enroll.align.evidence import EvidenceConfig, ViewStack, refuted
 from enroll.align.registration import (
@@ -28,7 +27,7 @@ from enroll.align.symmetry import Detection, Refuted, detect
 from enroll.align.views import SequenceData, load_object
 from enroll.clouds import Alignment, write_model_cloud
 from enroll.dataset import ObjectDir
-from enroll.geometry import inv_T, make_T, rotation_angle, transform_points
+from enroll.geometry import inv_T, make_T, quat_from_R, rot_axis, rotation_angle, transform_points
 from enroll.symmetry import SymmetrySpec
 
 log = logging.getLogger(__name__)
@@ -241,9 +240,7 @@ def loop_closure(
         """(4, 4) L, a motion in `name`'s plate frame, in its object frame less the symmetry
         element nearest it (a twin answer is no error)."""
         L_obj = T_obj_plate[name] @ L @ inv_T(T_obj_plate[name])
-        R = L_obj[:3, :3]
-        G = min(snap.symmetry.candidates_near(R), key=lambda G: rotation_angle(G.T @ R))
-        return L_obj @ make_T(G.T, np.zeros(3))
+        return L_obj @ make_T(snap.symmetry.nearest(L_obj[:3, :3]).T, np.zeros(3))
 
     out, moved = [], {}
     for a, b in zip(others, others[1:]):
@@ -266,10 +263,13 @@ def loop_closure(
 
 
 def _fraction(T: np.ndarray, f: float) -> np.ndarray:
-    """(4, 4) the part f of a small rigid motion T: its rotation vector and translation
-    scaled by f (about the frame's origin; exact to first order in the angle)."""
-    w = Rotation.from_matrix(T[:3, :3]).as_rotvec()
-    return make_T(Rotation.from_rotvec(f * w).as_matrix(), f * T[:3, 3])
+    """(4, 4) the part f of a small rigid motion T: its turn (about the same axis) and its
+    translation scaled by f (about the frame's origin; exact to first order in the angle)."""
+    q = quat_from_R(T[:3, :3])  # w >= 0: the turn is the short way, 2 atan2(|v|, w)
+    v = q[1:]
+    s = float(np.linalg.norm(v))
+    R = rot_axis(v, f * 2.0 * np.arctan2(s, q[0])) if s > 1e-12 else np.eye(3)
+    return make_T(R, f * T[:3, 3])
 
 
 def run_auto(

@@ -51,14 +51,13 @@ def relative_error(
     how far D moves `center_obj` (3,) (mesh frame) from where G takes it.
     """
     D = T_obj_plate_true_ref @ T_ref_s_est @ inv_T(T_obj_plate_true_s)
-    best_G, best = np.eye(3), np.inf
-    for G in symmetry.candidates_near(D[:3, :3]):
-        a = rotation_angle(G.T @ D[:3, :3])
-        if a < best:
-            best, best_G = a, G
+    G = symmetry.nearest(D[:3, :3])
     c = np.asarray(center_obj, np.float64)
     moved = D[:3, :3] @ c + D[:3, 3]
-    return PoseError(float(np.degrees(best)), float(np.linalg.norm(moved - best_G @ c) * 1e3))
+    return PoseError(
+        float(np.degrees(rotation_angle(G.T @ D[:3, :3]))),
+        float(np.linalg.norm(moved - G @ c) * 1e3),
+    )
 
 
 __all__ = ["PoseError", "relative_error", "true_T_obj_plate", "make_T"]
