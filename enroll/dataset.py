@@ -25,6 +25,7 @@ import numpy as np
 
 from enroll.devices.base import Intrinsics
 from enroll.errors import InvalidInputError, StorageError
+from enroll.fileio import write_bytes_atomic, write_text_atomic
 
 FORMAT_VERSION = 1
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$")
@@ -170,14 +171,8 @@ def ensure_writable(root: Path) -> None:
 
 
 def write_json(path: Path, data: Any) -> None:
-    """Write JSON atomically (temp file + rename), so a crash never leaves half a file."""
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        tmp.write_text(json.dumps(data, indent=2) + "\n")
-        os.replace(tmp, path)
-    except OSError as e:
-        tmp.unlink(missing_ok=True)
-        raise StorageError(f"cannot write {path}: {e.strerror or e}") from e
+    """Write JSON whole or not at all (`fileio.write_text_atomic`): the old file survives a crash."""
+    write_text_atomic(path, json.dumps(data, indent=2) + "\n")
 
 
 def read_json(path: Path) -> Any:
@@ -201,12 +196,7 @@ def write_png(path: Path, image: np.ndarray) -> None:
     ok, buf = cv2.imencode(".png", img, params)
     if not ok:
         raise StorageError(f"cannot encode {path.name} ({image.dtype}, {image.shape})")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with open(path, "wb") as f:
-            f.write(buf)  # the encoded array itself: no 3 MB copy
-    except OSError as e:
-        raise StorageError(f"cannot write {path}: {e.strerror or e}") from e
+    write_bytes_atomic(path, buf)  # the encoded array itself: no 3 MB copy
 
 
 def read_png(path: Path) -> np.ndarray:

@@ -49,3 +49,7 @@ class MissingExtraError(EnrollError):
 
 class StorageError(EnrollError):
     """A capture could not be written or read (full disk, existing data, corrupt files)."""
+
+
+class BusyError(StorageError):
+    """Another enroll run is writing the same folder (its lock is held); the message names it."""

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from disks import fill, small_disk
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -101,22 +102,18 @@ def test_png_round_trips_rgb_depth_and_mask(tmp_path: Path) -> None:
         np.testing.assert_array_equal(back, img)
 
 
-def test_full_disk_is_a_storage_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    real_open = open
-
-    def full_open(path, mode="r", *a, **k):  # type: ignore[no-untyped-def]
-        if "w" in mode:
-            raise OSError(errno.ENOSPC, "No space left on device")
-        return real_open(path, mode, *a, **k)
-
-    monkeypatch.setattr("builtins.open", full_open)
-    with pytest.raises(StorageError, match="No space left"):
-        write_png(tmp_path / "x.png", np.zeros((4, 4), np.uint8))
-    monkeypatch.setattr(
-        Path,
-        "write_text",
-        lambda *a, **k: (_ for _ in ()).throw(OSError(errno.ENOSPC, "No space left on device")),
-    )
-    with pytest.raises(StorageError, match="No space left"):
-        dataset.write_json(tmp_path / "x.json", {"a": 1})
-    assert not (tmp_path / "x.json").exists()
+def test_full_disk_keeps_the_old_file(tmp_path: Path) -> None:
+    """On a really full disk (a tmpfs) a write is a StorageError and the old file survives whole."""
+    with small_disk(tmp_path, 256) as disk:
+        old = np.full((64, 64), 7, np.uint8)
+        write_png(disk / "x.png", old)
+        dataset.write_json(disk / "x.json", {"a": 1})
+        fill(disk)
+        noisy = np.random.default_rng(0).integers(0, 65536, (256, 256), dtype=np.uint16)
+        with pytest.raises(StorageError, match="No space left"):
+            write_png(disk / "x.png", noisy)
+        with pytest.raises(StorageError, match="No space left"):
+            dataset.write_json(disk / "x.json", {"a": "b" * 1_000_000})
+        np.testing.assert_array_equal(read_png(disk / "x.png"), old)
+        assert dataset.read_json(disk / "x.json") == {"a": 1}
+        assert not [p for p in disk.iterdir() if p.name.startswith(".enroll-tmp-")]
