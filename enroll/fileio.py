@@ -80,6 +80,8 @@ def atomic_path(
             prefix=TEMP_PREFIX + path.name + ".",
             suffix=path.suffix if suffix is None else suffix,
         )
+        # mkstemp makes the file 0600: give it the old file's mode, or what open() would give
+        os.fchmod(fd, _mode_for(path))
         os.close(fd)
     except OSError as e:
         raise StorageError(f"cannot write {path}: {describe_os_error(e)}") from e
@@ -118,6 +120,15 @@ def remove_stale_temps(folder: Path) -> int:
         _remove(p)
         n += 1
     return n
+
+
+def _mode_for(path: Path) -> int:
+    try:
+        return os.stat(path).st_mode & 0o7777
+    except OSError:
+        umask = os.umask(0)
+        os.umask(umask)
+        return 0o666 & ~umask
 
 
 def _fsync_file(p: Path) -> None:

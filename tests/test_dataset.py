@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import stat
 from pathlib import Path
 
 import numpy as np
@@ -116,3 +118,17 @@ def test_full_disk_keeps_the_old_file(tmp_path: Path) -> None:
         np.testing.assert_array_equal(read_png(disk / "x.png"), old)
         assert dataset.read_json(disk / "x.json") == {"a": 1}
         assert not [p for p in disk.iterdir() if p.name.startswith(".enroll-tmp-")]
+
+
+def test_atomic_writes_keep_the_usual_file_mode(tmp_path: Path) -> None:
+    """A new file gets what open() would give (0666 less the umask), a rewritten one keeps its
+    mode: mkstemp's 0600 would hide a lab's shared dataset from its other users."""
+    old = os.umask(0o022)
+    try:
+        dataset.write_json(tmp_path / "a.json", {"a": 1})
+        assert stat.S_IMODE((tmp_path / "a.json").stat().st_mode) == 0o644
+        (tmp_path / "a.json").chmod(0o664)
+        dataset.write_json(tmp_path / "a.json", {"a": 2})
+        assert stat.S_IMODE((tmp_path / "a.json").stat().st_mode) == 0o664
+    finally:
+        os.umask(old)
