@@ -28,19 +28,83 @@ from enroll.synth.writer import SCHEMA_VERSION
 MANIFEST = "manifest.json"
 
 
-def _load_manifest(d: Path) -> dict[str, Any]:
+def _whole(v: Any, least: int = 0) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= least
+
+
+def _bad_entry(e: Any) -> str | None:
+    """What is wrong with one entry of a manifest's `shards` list (None: nothing)."""
+    if not isinstance(e, dict):
+        return f"is {json.dumps(e)}, not a shard entry"
+    f = e.get("file")
+    if not isinstance(f, str) or not f:
+        return "has no file name"
+    if f != Path(f).name or f in (".", "..") or "\\" in f:
+        return f"names {f!r}: a shard must be a file in the folder itself (no path, no ..)"
+    if e.get("split") not in ("train", "val"):
+        return f"({f}) has split {e.get('split')!r}, not train or val"
+    if not _whole(e.get("samples")) or not _whole(e.get("bytes")):
+        return f"({f}) needs whole numbers for samples and bytes"
+    sha = e.get("sha256")
+    if not isinstance(sha, str) or len(sha) != 64:
+        return f"({f}) has no sha256"
+    return None
+
+
+def _manifest_problem(m: Any) -> str | None:
+    """The first thing that makes a manifest unusable (None: it can be read)."""
+    if not isinstance(m, dict):
+        return "not a JSON object"
+    if m.get("schema_version") != SCHEMA_VERSION:
+        return f"schema version {m.get('schema_version')}, this reader knows {SCHEMA_VERSION}"
+    kind = m.get("kind")
+    if kind == "pose":
+        if not _whole(m.get("crop_size"), 1):
+            return f"crop_size is {json.dumps(m.get('crop_size'))}, not a positive whole number"
+    elif kind == "seg":
+        size = m.get("image_size")
+        if not (isinstance(size, list) and len(size) == 2 and all(_whole(v, 1) for v in size)):
+            return f"image_size is {json.dumps(size)}, not [height, width]"
+        if not _whole(m.get("max_objects"), 1):
+            return f"max_objects is {json.dumps(m.get('max_objects'))}, not a positive whole number"
+    else:
+        return f'kind is {json.dumps(kind)}, not "pose" or "seg"'
+    if not isinstance(m.get("compression", ""), str):
+        return "compression is not a name"
+    shards = m.get("shards")
+    if not isinstance(shards, list):
+        return "no list of shards"
+    seen = set()
+    for k, e in enumerate(shards):
+        bad = _bad_entry(e)
+        if bad is not None:
+            return f"shards[{k}] {bad}"
+        if e["file"] in seen:
+            return f"shards[{k}]: {e['file']} is listed twice"
+        seen.add(e["file"])
+    samples = m.get("samples", {})
+    if not isinstance(samples, dict) or not all(_whole(v) for v in samples.values()):
+        return "samples is not a count per split"
+    return None
+
+
+def read_manifest(d: Path | str) -> dict[str, Any]:
+    """A shard folder's manifest.json, checked enough to be used: StorageError (one line naming
+    the file and the fault) if it is missing, unreadable, of another schema version, or its
+    kind, sizes or shard list are not what enroll writes (a shard named by a path is refused:
+    a manifest never points outside its folder)."""
+    d = Path(d)
     try:
         m = json.loads((d / MANIFEST).read_text())
     except FileNotFoundError as e:
         raise StorageError(
             f"{d} has no {MANIFEST}: not a shard folder, or the run did not finish"
         ) from e
-    except (OSError, json.JSONDecodeError) as e:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise StorageError(f"cannot read {d / MANIFEST}: {e}") from e
-    if m.get("schema_version") != SCHEMA_VERSION:
-        raise StorageError(
-            f"{d / MANIFEST}: schema version {m.get('schema_version')}, this reader knows {SCHEMA_VERSION}"
-        )
+    bad = _manifest_problem(m)
+    if bad is not None:
+        raise StorageError(f"{d / MANIFEST}: {bad}")
     if m.get("compression", "").startswith("blosc"):
         try:
             import hdf5plugin  # noqa: F401  (registers the Blosc filter with HDF5)
@@ -65,7 +129,7 @@ class _Shards:
         self, folder: Path | str, split: str = "train", fields: Sequence[str] | None = None
     ) -> None:
         self.folder = Path(folder)
-        self.manifest = _load_manifest(self.folder)
+        self.manifest = read_manifest(self.folder)
         if self.manifest.get("kind") != self.KIND:
             raise StorageError(
                 f"{self.folder} holds {self.manifest.get('kind')!r} shards, not {self.KIND!r}"
@@ -95,7 +159,15 @@ class _Shards:
             self._handles, self._open_ds, self._pid = {}, {}, os.getpid()
         f = self._handles.get(k)
         if f is None:
-            f = self._handles[k] = h5py.File(self.folder / self.files[k], "r")
+            f = h5py.File(self.folder / self.files[k], "r")
+            v = f[self.GROUP].attrs.get("schema_version") if self.GROUP in f else None
+            if v != SCHEMA_VERSION:
+                f.close()
+                raise StorageError(
+                    f"{self.folder / self.files[k]}: schema version {v}, this reader knows "
+                    f"{SCHEMA_VERSION}"
+                )
+            self._handles[k] = f
         return f[self.GROUP]
 
     def _datasets(self, k: int) -> dict[str, h5py.Dataset]:
@@ -199,15 +271,128 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+# manifest field -> the shards' attribute that must equal it, per kind (decoded from JSON)
+_POSE_SAME = {
+    ("seed",): "seed",
+    ("plan_digest",): "plan_digest",
+    ("kind",): "kind",
+    ("classes",): "class_names",
+    ("crop_size",): "crop_size",
+    ("symmetry",): "symmetry",
+    ("encoding", "red_beta"): "red_beta",
+    ("encoding", "red_color"): "red_color",
+    ("pose_config", "blend"): "blend",
+    ("pose_config", "jitter_px"): "jitter_px",
+    ("pose_config", "max_occlusion"): "max_occlusion",
+}
+_SEG_SAME = {
+    ("seed",): "seed",
+    ("plan_digest",): "plan_digest",
+    ("kind",): "kind",
+    ("classes",): "class_names",
+    ("symmetry",): "symmetry",
+    ("max_objects",): "max_objects",
+    ("scene_config", "blend"): "blend",
+}
+_MISSING = object()
+
+
+def _plain(v: Any) -> Any:
+    """An HDF5 attribute or a manifest value as JSON would give it (for comparing the two)."""
+    if isinstance(v, bytes):
+        v = v.decode()
+    if isinstance(v, str) and v[:1] in "[{":
+        try:
+            v = json.loads(v)
+        except json.JSONDecodeError:
+            pass
+    if isinstance(v, np.generic):
+        v = v.item()
+    if isinstance(v, np.ndarray):
+        v = v.tolist()
+    return json.loads(json.dumps(v, sort_keys=True))
+
+
+def _field(m: dict, keys: tuple[str, ...]) -> Any:
+    v: Any = m
+    for k in keys:
+        if not isinstance(v, dict) or k not in v:
+            return _MISSING
+        v = v[k]
+    return v
+
+
+def _filters(ds: h5py.Dataset) -> dict[int, tuple[int, ...]]:
+    """Filter id -> its parameters, of a dataset's pipeline."""
+    plist = ds.id.get_create_plist()
+    out = {}
+    for i in range(plist.get_nfilters()):
+        code, _flags, values, _name = plist.get_filter(i)
+        out[int(code)] = tuple(int(v) for v in values)
+    return out
+
+
+def _compression_problem(ds: h5py.Dataset, name: str) -> str | None:
+    """Whether the images of a shard are compressed as the manifest's `compression` says."""
+    from enroll.synth.writer import COMPRESSIONS, compression_args
+
+    if name not in COMPRESSIONS:
+        return f"the manifest's compression {name!r} is not one enroll writes"
+    want = compression_args(name, colour=True)
+    have = _filters(ds)
+    code = {"lzf": 32000, "gzip": 1}.get(want.get("compression"), want.get("compression"))
+    if code is None:
+        ok = not have
+    elif code not in have:
+        ok = False
+    elif code == 32001:  # Blosc: the compressor is its 7th parameter (lz4 1, zstd 5)
+        ok = have[code][6:7] == tuple(want["compression_opts"])[6:7]
+    else:
+        ok = True
+    return None if ok else f"its images are not {name}-compressed, as the manifest says"
+
+
+def _attr_problems(m: dict, g: h5py.Group, entry: dict) -> list[str]:
+    """The manifest's own fields against one shard's attributes (and its images' filters)."""
+    out = []
+    attrs = g.attrs
+    same = _SEG_SAME if m.get("kind") == "seg" else _POSE_SAME
+    for keys, attr in same.items():
+        want = _field(m, keys)
+        if want is _MISSING:
+            continue  # an older manifest without the field: nothing to hold the shard to
+        have = _plain(attrs[attr]) if attr in attrs else _MISSING
+        if have is _MISSING or have != _plain(want):
+            shown = "none" if have is _MISSING else json.dumps(have)
+            out.append(
+                f"{'.'.join(keys)} is {json.dumps(_plain(want))} in the manifest, {shown} in the shard"
+            )
+    if _plain(attrs.get("split")) != entry["split"]:
+        out.append(
+            f"the manifest lists it as {entry['split']}, the shard says {_plain(attrs.get('split'))}"
+        )
+    stem = Path(entry["file"]).stem
+    number = stem.rsplit("-", 1)[-1]
+    if number.isdigit() and _plain(attrs.get("shard")) != int(number):
+        out.append(f"the shard calls itself number {_plain(attrs.get('shard'))}")
+    if "rgb" in g:
+        bad = _compression_problem(g["rgb"], m.get("compression", "none"))
+        if bad:
+            out.append(bad)
+    return out
+
+
 def verify(folder: Path | str) -> VerifyReport:
     """Check every shard the manifest lists: present, size, sha256, schema (fields, shapes,
-    dtypes, row counts). Problems are collected, one line each naming the shard."""
+    dtypes, row counts), and the manifest's own fields (seed, classes, crop, encoding, plan
+    digest, compression, ...) against each shard's attributes. Problems are collected, one
+    line each naming the shard; a manifest that cannot be read is a StorageError (one line)."""
     from enroll.synth.writer import pose_fields, seg_fields
 
     d = Path(folder)
-    m = _load_manifest(d)
+    m = read_manifest(d)
     rep = VerifyReport(d)
-    if m.get("kind") == "seg":
+    if m["kind"] == "seg":
         group = "seg"
         want = seg_fields(*m["image_size"], int(m["max_objects"]))
     else:
@@ -217,7 +402,7 @@ def verify(folder: Path | str) -> VerifyReport:
     for s in m["shards"]:
         p = d / s["file"]
         rep.checked += 1
-        if not p.exists():
+        if not p.is_file():
             rep.problems.append(f"{s['file']}: missing")
             continue
         if p.stat().st_size != s["bytes"]:
@@ -242,7 +427,8 @@ def verify(folder: Path | str) -> VerifyReport:
                         )
                 if g.attrs.get("schema_version") != SCHEMA_VERSION:
                     rep.problems.append(f"{s['file']}: schema_version attribute missing or wrong")
-        except (OSError, KeyError) as e:
+                rep.problems += [f"{s['file']}: {x}" for x in _attr_problems(m, g, s)]
+        except (OSError, KeyError, ValueError) as e:
             rep.problems.append(f"{s['file']}: not a readable shard ({e})")
             continue
         per_split[s["split"]] = per_split.get(s["split"], 0) + s["samples"]

@@ -182,11 +182,11 @@ def test_interrupted_run_leaves_nothing_unverifiable_and_resume_finishes(
     real = shard_jobs.write_shard
     calls = []
 
-    def dying(job, report=None):
+    def dying(job, report=None, guard=None):
         calls.append(job.task.file)
         if len(calls) == 2:
             raise KeyboardInterrupt  # killed while writing the second shard
-        return real(job, report)
+        return real(job, report, guard)
 
     monkeypatch.setattr(shard_jobs, "write_shard", dying)
     with pytest.raises(KeyboardInterrupt):
@@ -194,7 +194,8 @@ def test_interrupted_run_leaves_nothing_unverifiable_and_resume_finishes(
     monkeypatch.setattr(shard_jobs, "write_shard", real)
     d = out / "epsom_salts"
     assert not (d / "manifest.json").exists()
-    assert sorted(p.name for p in d.iterdir()) == ["train-00000.h5"]  # no partial file left
+    # no temporary file left (the lock file stays: it is free once its holder is gone)
+    assert sorted(p.name for p in d.iterdir()) == [".enroll.lock", "train-00000.h5"]
     with pytest.raises(EnrollError, match="--resume"):
         synthesize(_config(root, out))
     res = synthesize(_config(root, out, resume=True))

@@ -4,9 +4,14 @@ Each shard is one task, a pure function of (task, seed, config): the same comman
 byte-identical shards on any number of workers. Tasks run in local processes (`workers`), each
 writing its own shards; `scheduler` sends the same tasks to a Dask cluster instead.
 
-An interrupted run leaves only complete shards (they are renamed into place when finished) and
-no manifest naming anything missing: the manifest is written last. `resume` keeps the shards
-already there that match this command (their `plan_digest` attribute) and writes the rest.
+One run at a time writes a shard folder: `fileio.writer_lock` on `<out>/<name>/`, taken before
+anything there is touched and held to the end (a second run is refused in one line naming the
+first; the kernel drops the lock of a killed run). An interrupted run leaves only complete
+shards (written under temporary names, renamed into place when finished) and no manifest naming
+anything missing or different: the manifest is written last, and a run that will replace or
+remove a shard removes the old manifest first. `resume` keeps a shard only if its bytes are the
+ones the previous manifest recorded (sha256; with no manifest, only if it reads back whole) and
+it was made by this command (its `plan_digest`); it writes the rest.
 """
 
 from __future__ import annotations
@@ -14,6 +19,8 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import math
+import shutil
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -24,7 +31,8 @@ import numpy as np
 
 from enroll.dataset import now_iso, read_json, write_json
 from enroll.errors import EnrollError, InvalidInputError, StorageError
-from enroll.synth.backgrounds import require_scenes
+from enroll.fileio import fsync_dir, remove_stale_temps, writer_lock
+from enroll.synth.backgrounds import require_scenes, scene_dirs
 from enroll.synth.compositor import PoseConfig
 from enroll.synth.plan import Plan, ShardTask, SplitBy, make_plan
 from enroll.synth.scenes import SceneConfig
@@ -42,6 +50,13 @@ from enroll.synth.writer import (
 log = logging.getLogger(__name__)
 
 MANIFEST = "manifest.json"
+MAX_SEED = 2**63 - 1  # the shards' `seed` attribute is an HDF5 int64
+LOCK_WHAT = "enroll synthesize"
+
+# Bytes on disk per raw byte of a sample's images, measured (datasets/README.md, Compression:
+# 3600 mock samples at crop 320). The space check takes 0.8 of it, so that what it refuses
+# would not have fit; a run it lets through can still meet a full disk (one line, nothing lost).
+SIZE_RATIO = {"none": 1.0, "lzf": 0.65, "blosc-lz4": 0.53, "gzip": 0.46, "blosc-zstd": 0.45}
 
 
 class SynthProgress(Protocol):
@@ -107,6 +122,29 @@ class SynthConfig:
             raise InvalidInputError("--scenes must be 0 or more")
         if self.resume and self.overwrite:
             raise InvalidInputError("--resume and --overwrite exclude each other")
+        if self.n < 0:
+            raise InvalidInputError(f"--n {self.n}: give 0 or more pose samples")
+        if self.n == 0 and self.scenes == 0:
+            raise InvalidInputError(
+                "--n 0 and no --scenes: nothing to synthesize (give --n N pose samples, "
+                "--scenes M segmentation scenes, or both)"
+            )
+        if not 0 <= self.seed <= MAX_SEED:
+            raise InvalidInputError(
+                f"--seed {self.seed}: use a whole number from 0 to {MAX_SEED} (2**63 - 1)"
+            )
+        if self.workers < 0:
+            raise InvalidInputError(
+                f"--workers {self.workers}: give 0 (one per core) or a number of processes"
+            )
+        for flag, v in (
+            ("--jitter", self.pose.jitter_px),
+            ("--max-occlusion", self.pose.max_occlusion),
+            ("--red-beta", self.pose.red_beta),
+            ("--val-fraction", self.val_fraction),
+        ):
+            if not math.isfinite(v):
+                raise InvalidInputError(f"{flag} {v}: give a finite number")
 
     @property
     def out_dir(self) -> Path:
@@ -147,29 +185,99 @@ def _check_sizes(name: str, views: Sequence[SourceView], scenes: Sequence[Path],
             )
 
 
-def _shard_ok(path: Path, digest: str, n: int, group: str = "pose") -> bool:
+def _recorded(d: Path) -> dict[str, dict] | None:
+    """The previous manifest's entries by file name (None: no manifest); a manifest that cannot
+    be trusted is one line, not a guess."""
+    from enroll.shards import read_manifest
+
+    if not (d / MANIFEST).exists():
+        return None
     try:
-        with h5py.File(path, "r") as f:
+        m = read_manifest(d)
+    except StorageError as e:
+        raise StorageError(
+            f"{e}; --resume needs it to know which shards are whole: delete it to keep only the "
+            "shards that read back whole, or --overwrite to write them all again"
+        ) from e
+    return {e["file"]: e for e in m["shards"]}
+
+
+def _plan_digest(f: h5py.File, group: str) -> str | None:
+    v = f[group].attrs.get("plan_digest")
+    return v.decode() if isinstance(v, bytes) else v
+
+
+def _keepable(p: Path, t: ShardTask, digest: str, group: str, recorded) -> ShardInfo | None:
+    """The shard at `p` if --resume may keep it for task `t`: made by this command (its
+    plan_digest) with the right row count, and its bytes the ones the previous manifest recorded
+    (`recorded`: file -> entry) or, with no manifest, every dataset reading back whole."""
+    n = len(t.indices)
+    try:
+        size = p.stat().st_size
+        with h5py.File(p, "r") as f:
             g = f[group]
-            return g.attrs.get("plan_digest") == digest and all(len(d) == n for d in g.values())
-    except (OSError, KeyError):
-        return False
+            if (
+                _plan_digest(f, group) != digest
+                or not len(g)
+                or any(len(ds) != n for ds in g.values())
+            ):
+                return None
+            if recorded is None:
+                for ds in g.values():  # every chunk decoded: a flipped byte fails its filter
+                    for a in range(0, n, 64):
+                        ds[a : a + 64]
+    except (OSError, KeyError, ValueError, RuntimeError, TypeError):
+        return None
+    if recorded is not None:
+        e = recorded.get(t.file)
+        if e is None or (e["bytes"], e["samples"], e["split"]) != (size, n, t.split):
+            return None
+    sha = sha256_file(p)
+    if recorded is not None and sha != recorded[t.file]["sha256"]:
+        return None
+    return ShardInfo(t.file, t.split, n, sha, size)
 
 
-def _prepare_dir(d: Path, config: SynthConfig) -> None:
-    for p in d.glob("*.partial"):  # left by an interrupted run: never listed, never complete
-        p.unlink()
-    existing = sorted(d.glob("*.h5")) + ([d / MANIFEST] if (d / MANIFEST).exists() else [])
-    if not existing:
+def _remove_manifest(d: Path) -> None:
+    """Before any shard is replaced or removed: a manifest names only shards that are there."""
+    try:
+        (d / MANIFEST).unlink()
+    except FileNotFoundError:
         return
+    fsync_dir(d)
+
+
+def _sort_out(
+    d: Path, tasks: list[ShardTask], digest: str, group: str, config: SynthConfig
+) -> tuple[list[ShardInfo], list[ShardTask]]:
+    """(shards kept, tasks to write) in folder `d` (its lock held); removes what is replaced."""
+    existing = sorted(d.glob("*.h5"))
+    if not existing and not (d / MANIFEST).exists():
+        return [], list(tasks)
     if config.overwrite:
+        _remove_manifest(d)
         for p in existing:
             p.unlink()
-    elif not config.resume:
+        return [], list(tasks)
+    if not config.resume:
         raise StorageError(
             f"{d} already holds shards: --resume to finish an interrupted run, "
             "--overwrite to start again"
         )
+    recorded = _recorded(d)
+    kept: list[ShardInfo] = []
+    todo: list[ShardTask] = []
+    for t in tasks:
+        info = _keepable(d / t.file, t, digest, group, recorded)
+        if info is not None:
+            kept.append(info)
+        else:
+            todo.append(t)
+    if todo:
+        _remove_manifest(d)
+    for t in todo:
+        (d / t.file).unlink(missing_ok=True)
+    return kept, todo
 
 
 def synthesize_object(
@@ -260,19 +368,29 @@ def _write_dataset(
     """The shards of one dataset folder: keep what --resume may keep, write the rest, then the
     manifest (last, atomically)."""
     d = config.out_dir / name
-    d.mkdir(parents=True, exist_ok=True)
-    _prepare_dir(d, config)
-    tasks = plan.shards(config.shard_size)
-    kept: list[ShardInfo] = []
-    jobs = []
-    for t in tasks:
-        p = d / t.file
-        if config.resume and p.exists() and _shard_ok(p, digest, len(t.indices), group):
-            size = p.stat().st_size
-            kept.append(ShardInfo(t.file, t.split, len(t.indices), sha256_file(p), size))
-            continue
-        p.unlink(missing_ok=True)
-        jobs.append(make_job(t, p))
+    with writer_lock(d, LOCK_WHAT):  # before anything in d is touched, to the manifest
+        remove_stale_temps(d)  # a killed writer's; no other writer of d is running
+        for p in d.glob("*.partial"):  # an older enroll's unfinished shards
+            p.unlink()
+        tasks = plan.shards(config.shard_size)
+        kept, todo = _sort_out(d, tasks, digest, group, config)
+        jobs = [make_job(t, d / t.file) for t in todo]
+        return _run_and_record(name, d, plan, tasks, kept, jobs, digest, extra, config, progress)
+
+
+def _run_and_record(
+    name: str,
+    d: Path,
+    plan: Plan,
+    tasks: list[ShardTask],
+    kept: list[ShardInfo],
+    jobs: list,
+    digest: str,
+    extra: dict,
+    config: SynthConfig,
+    progress: SynthProgress | None,
+) -> ObjectResult:
+    """Write the jobs' shards, then the manifest of every shard of the folder."""
     if progress is not None:
         progress.started(name, sum(len(j.task.indices) for j in jobs), len(jobs), len(kept))
     told = getattr(progress, "samples_done", None)  # optional in the protocol
@@ -310,10 +428,74 @@ def synthesize(config: SynthConfig, progress: SynthProgress | None = None) -> li
     of segmentation scenes over all of them."""
     if not config.objects:
         raise InvalidInputError("no object to synthesize: give --object NAME or --all")
+    _check_space(config)
     out = [synthesize_object(n, config, progress) for n in config.objects] if config.n else []
     if config.scenes:
         out.append(synthesize_scenes(config, progress))
     return out
+
+
+def _common_size(scenes: Sequence[Path], warn: bool = True) -> tuple[list[Path], tuple[int, int]]:
+    """The background scenes of the most common size (H, W) and that size: one image size per
+    segmentation dataset."""
+    sizes = [
+        (int(m["height"]), int(m["width"])) for m in (read_json(p / "scene.json") for p in scenes)
+    ]
+    size = max(set(sizes), key=lambda s: (sizes.count(s), s))
+    skipped = len([s for s in sizes if s != size])
+    if skipped and warn:
+        log.warning("%d background scenes are not %dx%d and are not used", skipped, *size[::-1])
+    return [p for p, s in zip(scenes, sizes) if s == size], size
+
+
+def _gb(b: float) -> str:
+    return f"{b / 1e9:.1f} GB" if b >= 1e8 else f"{b / 1e6:.1f} MB"
+
+
+def _check_space(config: SynthConfig) -> None:
+    """Refuse up front a run whose shards would not fit on the disk of `config.out_dir`: at least
+    (0.8 of the measured bytes per sample of its compression) x samples, against the free space
+    plus the shards already in the folders it replaces or keeps."""
+    ratio = 0.8 * SIZE_RATIO[config.compression]
+    S = config.pose.crop
+    need = 0.0
+    if config.n:
+        need += len(config.objects) * config.n * ratio * S * S * 6  # rgb, mask, uint16 depth
+    dirs = scene_dirs(config.root) if config.scenes else []
+    if dirs:
+        _, (H, W) = _common_size(dirs, warn=False)
+        P = config.scene.max_objects  # obj_mask: all but empty where compressed
+        per = (
+            H * W * (9 + (P if config.compression == "none" else 0))
+        )  # rgb, label, instance, depth
+        need += config.scenes * ratio * per
+    out = config.out_dir
+    names = list(config.objects) + ([scenes_name(config.objects)] if config.scenes else [])
+    there = sum(p.stat().st_size for n in names for p in (out / n).glob("*.h5"))
+    probe = out
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    try:
+        free = shutil.disk_usage(probe).free
+    except OSError:
+        return  # nothing to measure: writing will say what is wrong
+    if need > free + there:
+        what = " and ".join(
+            (
+                [
+                    f"--n {config.n}"
+                    + (f" x {len(config.objects)} objects" if len(config.objects) > 1 else "")
+                ]
+                if config.n
+                else []
+            )
+            + ([f"--scenes {config.scenes}"] if dirs else [])
+        )
+        raise StorageError(
+            f"{what} would take at least {_gb(need)} in {out} ({config.compression}, crop {S}), "
+            f"and {_gb(free + there)} is free there: free some space, use a smaller --n, "
+            "or --out on a larger disk"
+        )
 
 
 def scenes_name(objects: Sequence[str]) -> str:
@@ -325,15 +507,7 @@ def synthesize_scenes(config: SynthConfig, progress: SynthProgress | None = None
     from enroll.synth.source import load_source
 
     srcs: list[SourceObject] = [load_source(config.root, n) for n in config.objects]
-    scenes = list(require_scenes(config.root))
-    sizes = [
-        (int(m["height"]), int(m["width"])) for m in (read_json(p / "scene.json") for p in scenes)
-    ]
-    size = max(set(sizes), key=lambda s: (sizes.count(s), s))  # one image size per dataset
-    skipped = len([s for s in sizes if s != size])
-    if skipped:
-        log.warning("%d background scenes are not %dx%d and are not used", skipped, *size[::-1])
-    scenes = [p for p, s in zip(scenes, sizes) if s == size]
+    scenes, size = _common_size(require_scenes(config.root))
     classes = {str(s.class_id): s.name for s in srcs}
     class_of = {s.name: s.class_id for s in srcs}
     top = max(s.class_id for s in srcs)

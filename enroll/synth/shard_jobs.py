@@ -27,6 +27,7 @@ OCCLUDER_VIEWS_PER_SHARD = 6
 PROGRESS_EVERY = 25  # samples between progress reports of a shard (a bar that moves, few messages)
 
 Report = Callable[[int], None]  # a shard's samples made so far
+Guard = Callable[[], None]  # raises to stop a shard: before each sample and before its rename
 
 
 @dataclass(frozen=True)
@@ -85,9 +86,11 @@ def _pose_scene_cached(path: Path, stamp: tuple, unit: float, max_side: int):
     return sc, d, patches
 
 
-def write_shard(job: ShardJob, report: Report | None = None) -> ShardInfo:
+def write_shard(
+    job: ShardJob, report: Report | None = None, guard: Guard | None = None
+) -> ShardInfo:
     """Make and write one shard's samples; returns its ShardInfo. report(done) is called every
-    PROGRESS_EVERY samples."""
+    PROGRESS_EVERY samples; guard (`ShardWriter`) before each sample and before the rename."""
     task, plan, S = job.task, job.plan, job.pose.crop
     split_code = 0 if task.split == "train" else 1
     rng = np.random.default_rng([plan.seed, 3, split_code, task.number])
@@ -113,7 +116,7 @@ def write_shard(job: ShardJob, report: Report | None = None) -> ShardInfo:
     fields = pose_fields(S)
     prepared: dict[int, WarpSource] = {}  # samples come view by view: each view decoded once
     with ShardWriter(
-        job.path, task.split, "pose", fields, len(task.indices), job.compression, job.attrs
+        job.path, task.split, "pose", fields, len(task.indices), job.compression, job.attrs, guard
     ) as w:
         for n_done, i in enumerate(task.indices, 1):
             r = sample_rng(plan.seed, i)
@@ -159,16 +162,19 @@ class SceneJob:
     attrs: dict
 
 
-def write_scene_shard(job: SceneJob, report: Report | None = None) -> ShardInfo:
+def write_scene_shard(
+    job: SceneJob, report: Report | None = None, guard: Guard | None = None
+) -> ShardInfo:
     """Make and write one segmentation shard; returns its ShardInfo. report(done) is called
-    every PROGRESS_EVERY scenes."""
+    every PROGRESS_EVERY scenes; guard as in `write_shard`."""
     from enroll.devices.base import Intrinsics
 
     H, W = job.size
     unit = job.objects[0][1][0].depth_scale
     fields = seg_fields(H, W, job.scene.max_objects)
+    t = job.task
     with ShardWriter(
-        job.path, job.task.split, "seg", fields, len(job.task.indices), job.compression, job.attrs
+        job.path, t.split, "seg", fields, len(t.indices), job.compression, job.attrs, guard
     ) as w:
         for n_done, i in enumerate(job.task.indices, 1):
             r = np.random.default_rng([job.seed, 4, int(i)])
@@ -207,8 +213,12 @@ def write_scene_shard(job: SceneJob, report: Report | None = None) -> ShardInfo:
         return w.close()
 
 
-def write_job(job: ShardJob | SceneJob, report: Report | None = None) -> ShardInfo:
+def write_job(
+    job: ShardJob | SceneJob, report: Report | None = None, guard: Guard | None = None
+) -> ShardInfo:
     """Write the shard of either kind of job."""
+    if guard is not None:
+        guard()  # a queued job of a stopped run: not even its set-up
     if isinstance(job, SceneJob):
-        return write_scene_shard(job, report)
-    return write_shard(job, report)
+        return write_scene_shard(job, report, guard)
+    return write_shard(job, report, guard)
