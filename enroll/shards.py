@@ -332,24 +332,31 @@ def _filters(ds: h5py.Dataset) -> dict[int, tuple[int, ...]]:
     return out
 
 
-def _compression_problem(ds: h5py.Dataset, name: str) -> str | None:
-    """Whether the images of a shard are compressed as the manifest's `compression` says."""
-    from enroll.synth.writer import COMPRESSIONS, compression_args
+def _is_compressed_as(have: dict[int, tuple[int, ...]], name: str) -> bool:
+    from enroll.synth.writer import compression_args
 
-    if name not in COMPRESSIONS:
-        return f"the manifest's compression {name!r} is not one enroll writes"
     want = compression_args(name, colour=True)
-    have = _filters(ds)
     code = {"lzf": 32000, "gzip": 1}.get(want.get("compression"), want.get("compression"))
     if code is None:
-        ok = not have
-    elif code not in have:
-        ok = False
-    elif code == 32001:  # Blosc: the compressor is its 7th parameter (lz4 1, zstd 5)
-        ok = have[code][6:7] == tuple(want["compression_opts"])[6:7]
-    else:
-        ok = True
-    return None if ok else f"its images are not {name}-compressed, as the manifest says"
+        return not have
+    if code not in have:
+        return False
+    if code == 32001:  # Blosc: the compressor is its 7th parameter (lz4 1, zstd 5)
+        return have[code][6:7] == tuple(want["compression_opts"])[6:7]
+    return True
+
+
+def _compression_problem(ds: h5py.Dataset, name: str) -> str | None:
+    """Whether the images of a shard are compressed as the manifest's `compression` says."""
+    from enroll.synth.writer import COMPRESSIONS
+
+    if name not in COMPRESSIONS:
+        return f"compression is {json.dumps(name)} in the manifest, not one enroll writes"
+    have = _filters(ds)
+    if _is_compressed_as(have, name):
+        return None
+    actual = next((c for c in COMPRESSIONS if _is_compressed_as(have, c)), "another filter")
+    return f"compression is {json.dumps(name)} in the manifest, {json.dumps(actual)} in the shard"
 
 
 def _attr_problems(m: dict, g: h5py.Group, entry: dict) -> list[str]:
