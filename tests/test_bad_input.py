@@ -300,3 +300,61 @@ def test_calibration_advice_blames_lighting_when_markers_are_big_enough() -> Non
         )
     msg = str(e.value)
     assert "light it evenly" in msg and "resolution" not in msg
+
+
+# ------------------------------------------------------------------ synthesize
+
+
+@pytest.fixture(scope="module")
+def synth_ready(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from tests.synth_helpers import synth_root
+
+    return synth_root(tmp_path_factory, "bad_synth")
+
+
+def _synthesize(root: Path, out: Path, *args: str) -> list[str]:
+    base = ["synthesize", "--object", "epsom_salts", "--root", str(root), "--out", str(out)]
+    return [*base, "--crop", "96", "--workers", "1", *args]
+
+
+@pytest.mark.parametrize(
+    "args, phrase",
+    [
+        (["--seed", "-1"], "--seed -1: use a whole number from 0 to"),
+        (["--seed", str(2**70)], f"--seed {2**70}: use a whole number from 0 to"),
+        (["--jitter", "nan"], "--jitter nan: give a finite number"),
+        (["--workers", "-1"], "--workers -1: give 0 (one per core)"),
+        (["--n", "0"], "--n 0 and no --scenes: nothing to synthesize"),
+        (["--n", "-8"], "--n -8: give 0 or more"),
+        (["--n", str(10**9)], "would take at least"),  # ~70 TB at crop 96
+    ],
+)
+def test_bad_synthesize_options_are_one_line_and_write_nothing(
+    synth_ready: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], args, phrase: str
+) -> None:
+    out = tmp_path / "shards"
+    err = _one_line_error(*_run(capsys, *_synthesize(synth_ready, out, *args)))
+    lines = [x for x in err.splitlines() if x.strip()]
+    assert len(lines) == 1 and phrase in lines[0], err
+    assert not out.exists()
+
+
+def test_n_beyond_the_disk_names_the_size_and_the_free_space(
+    synth_ready: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from tests.disks import small_disk
+
+    with small_disk(tmp_path, 4096) as disk:  # 4 MB: 800 samples at crop 96 need 23 MB
+        err = _one_line_error(*_run(capsys, *_synthesize(synth_ready, disk, "--n", "800")))
+        assert "would take at least 18.8 MB" in err and "4.2 MB is free" in err, err
+        assert list(disk.iterdir()) == []
+        # what fits is not refused: 16 samples, ~0.2 MB
+        assert _run(capsys, *_synthesize(synth_ready, disk, "--n", "16"))[0] == 0
+
+
+def test_resume_into_a_read_only_output_folder_is_one_line(
+    synth_ready: Path, read_only_dir: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = read_only_dir / "shards"
+    err = _one_line_error(*_run(capsys, *_synthesize(synth_ready, out, "--n", "16", "--resume")))
+    assert "cannot write to" in err and str(out) in err, err
