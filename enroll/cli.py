@@ -367,7 +367,8 @@ class Synthesize:
     scheduler: str | None = None
     """Address of a Dask scheduler to run the shard tasks on instead (needs distributed)."""
     resume: Annotated[bool, _Flag] = False
-    """Keep the shards an interrupted run finished; write the rest."""
+    """Keep the shards an interrupted run finished (whose bytes are the ones its manifest
+    recorded, or with no manifest that read back whole); write the rest."""
     overwrite: Annotated[bool, _Flag] = False
     """Replace existing shards."""
 
@@ -447,7 +448,7 @@ class Verify:
         if not rep.ok:
             raise EnrollError(
                 f"{self.folder}: {len(rep.problems)} problem(s) in {rep.checked} shards; "
-                "enroll synthesize --resume rewrites missing shards, --overwrite all"
+                "enroll synthesize --resume rewrites missing or altered shards, --overwrite all"
             )
         out.print(
             f"[green]✓[/green] {self.folder}: {rep.checked} shards, {rep.samples} samples verified"

@@ -180,6 +180,31 @@ def test_a_killed_run_leaves_no_worker_and_no_stale_lock(root: Path, clean: Path
     assert _files(d) == _files(clean)  # its temporary files removed
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_a_process_that_asked_to_die_with_its_parent_does(tmp_path: Path) -> None:
+    # a parent starts a child that calls die_with_parent() and then sleeps; the parent dies
+    code = (
+        "import os, subprocess, sys, time\n"
+        "c = subprocess.Popen([sys.executable, '-c', 'import sys; from enroll.synth.workers import "
+        'die_with_parent as d; d(); open(sys.argv[1], "w").close(); import time; time.sleep(60)\', '
+        f"{str(tmp_path / 'ready')!r}], stdout=subprocess.DEVNULL)\n"
+        "print(c.pid, flush=True)\n"
+        f"while not os.path.exists({str(tmp_path / 'ready')!r}) and c.poll() is None:\n"
+        "    time.sleep(0.01)\n"
+        "os._exit(0)\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    r = subprocess.run(
+        [sys.executable, "-c", code], env=env, stdout=subprocess.PIPE, text=True, timeout=120
+    )
+    child = int(r.stdout.split()[0])
+    assert (tmp_path / "ready").exists()  # it ran, asked, and was waiting
+    t = time.monotonic()
+    while _alive(child) and time.monotonic() - t < 5:
+        time.sleep(0.02)
+    assert not _alive(child)
+
+
 def test_no_shard_is_renamed_in_once_the_guard_says_stop(tmp_path: Path) -> None:
     from enroll.synth.writer import ShardWriter
 
