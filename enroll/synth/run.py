@@ -20,6 +20,7 @@ import hashlib
 import json
 import logging
 import math
+import os
 import shutil
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
@@ -475,6 +476,8 @@ def _check_space(config: SynthConfig) -> None:
     probe = out
     while not probe.exists() and probe != probe.parent:
         probe = probe.parent
+    if not os.access(probe, os.W_OK):
+        return  # a read-only folder: writing it says so (its free space is beside the point)
     try:
         free = shutil.disk_usage(probe).free
     except OSError:
