@@ -53,6 +53,25 @@ def _asker(yes: bool, bar: Progress | None = None):
     return ask
 
 
+def _confirmer(yes: bool, bar: Progress | None = None):
+    """Asks the user to agree to something that deletes data; with --yes or no terminal the
+    answer is no (a script never deletes captures unasked)."""
+
+    def confirm(question: str) -> bool:
+        if yes or not sys.stdin.isatty():
+            return False
+        if bar is not None:
+            bar.stop()
+        try:
+            answer = err.input(f"[bold]{question}.[/bold] Go ahead? [y/N] ")
+        finally:
+            if bar is not None:
+                bar.start()
+        return answer.strip().lower() in ("y", "yes")
+
+    return confirm
+
+
 def _progress() -> Progress:
     return Progress(
         TextColumn("{task.description}"),
@@ -119,7 +138,9 @@ class Capture:
                 def sequence_done(self, result: SequenceResult) -> None:
                     pass
 
-            run = run_capture(self.rig, config, _asker(self.yes, bar), Shown())
+            run = run_capture(
+                self.rig, config, _asker(self.yes, bar), Shown(), _confirmer(self.yes, bar)
+            )
         result = run.result
         for s in result.captured:
             out.print(f"[green]✓[/green] {s.path}  {s.views} views  {s.seconds:.1f} s")
@@ -245,6 +266,8 @@ class Info:
             seqs = ", ".join(map(str, o.sequences)) or "-"
             if o.interrupted:
                 seqs += f" (interrupted: {', '.join(map(str, o.interrupted))})"
+            if o.damaged:
+                seqs += f" (damaged: {', '.join(map(str, o.damaged))})"
             t.add_row(
                 o.name,
                 str(o.class_id),

@@ -34,6 +34,7 @@ from enroll.capture.volume import WORK_HEIGHT_M, WORK_RADIUS_M
 from enroll.dataset import ObjectDir, SequenceDir, ViewRecord, read_json
 from enroll.devices.base import Intrinsics
 from enroll.errors import EnrollError, StorageError
+from enroll.fileio import atomic_path, remove_stale_temps, writer_lock
 from enroll.geometry import T_cam_plate, inv_T, is_rigid, transform_points
 
 log = logging.getLogger(__name__)
@@ -216,7 +217,11 @@ def _view_from_disk(
 
 
 def write_cloud(path: Path, cloud: o3d.geometry.PointCloud) -> Path:
-    """Binary PLY: float32 positions and normals, uchar colours."""
+    """Binary PLY: float32 positions and normals, uchar colours. Whole or not at all: written to
+    a temporary file, read back (open3d's writer does not report a short write on a full disk)
+    and only then renamed over `path`; on any failure the old file stays and StorageError
+    names `path`."""
+    n = len(cloud.points)
     t = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.asarray(cloud.points, dtype=np.float32)))
     if cloud.has_normals():
         t.point.normals = o3d.core.Tensor(np.asarray(cloud.normals, dtype=np.float32))
@@ -224,11 +229,18 @@ def write_cloud(path: Path, cloud: o3d.geometry.PointCloud) -> Path:
         rgb = np.clip(np.round(np.asarray(cloud.colors) * 255.0), 0, 255).astype(np.uint8)
         t.point.colors = o3d.core.Tensor(rgb)
     path = Path(path)
-    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
-    if not o3d.t.io.write_point_cloud(str(tmp), t):
-        tmp.unlink(missing_ok=True)
-        raise StorageError(f"cannot write {path}")
-    tmp.replace(path)
+
+    def reads_back(tmp: Path) -> None:
+        back = o3d.t.io.read_point_cloud(str(tmp), format="ply")
+        got = 0 if back.is_empty() else len(back.point.positions)
+        if got != n:
+            raise StorageError(
+                f"cannot write {path}: {got} of {n} points read back (is the disk full?)"
+            )
+
+    with atomic_path(path, check=reads_back) as tmp:
+        if not o3d.t.io.write_point_cloud(str(tmp), t):
+            raise StorageError(f"cannot write {path}")
     return path
 
 
@@ -334,13 +346,21 @@ def write_object_clouds(
     progress(done, total) counts sequences. Raises EnrollError when the object has no complete
     sequence or one lacks T_cam_table.
     """
-    seqs = obj.sequences()
-    if not seqs:
+    if not obj.path.is_dir():
         raise EnrollError(f"{obj.name} has no complete sequence under {obj.root}")
-    paths = []
-    for i, seq in enumerate(seqs):
-        paths.append(write_sequence_cloud(seq, config=config))
-        if progress is not None:
-            progress(i + 1, len(seqs))
-    aligned = (obj.path / ALIGNMENT_FILE).exists()
-    return ObjectClouds(tuple(paths), write_model_cloud(obj, config=config) if aligned else None)
+    # One writer per object folder: a capture adding sequences, or a second `enroll clouds`,
+    # is refused in one line rather than racing this run's files.
+    with writer_lock(obj.path, "enroll clouds"):
+        seqs = obj.sequences()
+        if not seqs:
+            raise EnrollError(f"{obj.name} has no complete sequence under {obj.root}")
+        remove_stale_temps(obj.path)
+        paths = []
+        for i, seq in enumerate(seqs):
+            remove_stale_temps(seq.path)
+            paths.append(write_sequence_cloud(seq, config=config))
+            if progress is not None:
+                progress(i + 1, len(seqs))
+        aligned = (obj.path / ALIGNMENT_FILE).exists()
+        model = write_model_cloud(obj, config=config) if aligned else None
+    return ObjectClouds(tuple(paths), model)

@@ -224,17 +224,48 @@ class SequenceDir:
 
     @property
     def is_complete(self) -> bool:
-        """True for a renamed-into-place sequence whose sequence.json says complete."""
-        f = self.path / "sequence.json"
-        if self.path.suffix == ".partial" or not f.exists():
-            return False
+        """True for a renamed-into-place sequence whose record reads and whose files are all
+        there; a `.partial` folder never is. A damaged `seq_NNN/` is not complete either, but is
+        not merely unfinished: `problem()` says what is wrong with it."""
+        return self.path.suffix != ".partial" and self.problem() is None
+
+    def problem(self) -> str | None:
+        """What makes this `seq_NNN/` unusable, naming the file (None when it is whole).
+
+        A `seq_NNN/` appears only by renaming a sequence whose views were all on disk, so an
+        unreadable sequence.json or a missing view file is damage (an edit, a lost file, two
+        writers at once), never a capture still under way.
+        """
         try:
-            return bool(read_json(f).get("complete", False))
-        except StorageError:
-            return False
+            self.checked_record()
+        except StorageError as e:
+            return str(e)
+        return None
+
+    def checked_record(self) -> SequenceRecord:
+        """`record()`, after checking that it says complete and that every file it lists exists;
+        StorageError naming the first missing or unreadable file otherwise."""
+        rec = self.record()
+        if not rec.complete:
+            raise StorageError(f"{self.path / 'sequence.json'} says the sequence is not complete")
+        names = [*rec.background.values()]
+        for v in rec.views:
+            names += [v.color, v.depth, v.mask]
+        for name in names:
+            if not (self.path / name).is_file():
+                raise StorageError(f"missing file {self.path / name} (listed in its sequence.json)")
+        return rec
 
     def record(self) -> SequenceRecord:
-        return SequenceRecord.from_json(read_json(self.path / "sequence.json"))
+        """sequence.json, or StorageError naming it when it is missing, not JSON or not a record."""
+        f = self.path / "sequence.json"
+        d = read_json(f)
+        try:
+            return SequenceRecord.from_json(d)
+        except KeyError as e:
+            raise StorageError(f"{f} is not a valid sequence record: no {e.args[0]!r}") from e
+        except (TypeError, ValueError, AttributeError) as e:
+            raise StorageError(f"{f} is not a valid sequence record: {e}") from e
 
     def write_record(self, rec: SequenceRecord) -> None:
         write_json(self.path / "sequence.json", rec.to_json())
@@ -288,20 +319,45 @@ class ObjectDir:
         return SequenceDir(self.path / f"seq_{index:03d}.partial")
 
     def sequences(self) -> list[SequenceDir]:
-        """Complete sequences, in index order."""
-        if not self.path.is_dir():
-            return []
-        seqs = [SequenceDir(p) for p in sorted(self.path.glob("seq_[0-9][0-9][0-9]"))]
-        return [s for s in seqs if s.is_complete]
+        """Complete sequences, in index order; StorageError naming the file if a `seq_NNN/` is
+        damaged (see `SequenceDir.problem`): a sequence is never silently left out."""
+        scan = self.scan()
+        if scan.damaged:
+            seq, problem = scan.damaged[0]
+            raise StorageError(damaged_message(self, seq, problem))
+        return scan.complete
+
+    def scan(self) -> SequenceScan:
+        """Every `seq_NNN/` folder, sorted into complete and damaged ones (index order)."""
+        complete: list[SequenceDir] = []
+        damaged: list[tuple[SequenceDir, str]] = []
+        if self.path.is_dir():
+            for p in sorted(self.path.glob("seq_[0-9][0-9][0-9]")):
+                seq = SequenceDir(p)
+                problem = seq.problem()
+                if problem is None:
+                    complete.append(seq)
+                else:
+                    damaged.append((seq, problem))
+        return SequenceScan(complete, damaged)
 
     def record(self) -> ObjectRecord | None:
         f = self.path / "object.json"
         if not f.exists():
             return None
+        d = read_json(f)
         try:
-            return ObjectRecord(**read_json(f))
-        except TypeError as e:  # a field missing or unknown
+            rec = ObjectRecord(**d)
+        except TypeError as e:  # a field missing or unknown, or not an object at all
             raise StorageError(f"{f} is not a valid object record: {e}") from e
+        for name, kind in (("name", str), ("class_id", int), ("sequences", int)):
+            value = getattr(rec, name)
+            if not isinstance(value, kind) or isinstance(value, bool):
+                raise StorageError(
+                    f"{f} is not a valid object record: {name} must be "
+                    f"{'an integer' if kind is int else 'a string'}, not {value!r}"
+                )
+        return rec
 
     def write_record(self, rec: ObjectRecord) -> None:
         try:
@@ -320,6 +376,23 @@ class ObjectDir:
         except OSError as e:
             raise StorageError(f"cannot move {src} into place: {e.strerror or e}") from e
         return SequenceDir(dst)
+
+
+@dataclass(frozen=True)
+class SequenceScan:
+    """An object's `seq_NNN/` folders: those whole, and those damaged with what is wrong."""
+
+    complete: list[SequenceDir]
+    damaged: list[tuple[SequenceDir, str]]
+
+
+def damaged_message(obj: ObjectDir, seq: SequenceDir, problem: str) -> str:
+    """One line for a damaged sequence: what is wrong, and how a user proceeds."""
+    return (
+        f"{seq.path.name} of {obj.name} is damaged: {problem}; restore the file or move "
+        f"{seq.path} away, or capture it again (enroll capture --object {obj.name} --resume "
+        "asks before replacing it)"
+    )
 
 
 def list_objects(root: Path) -> list[ObjectDir]:

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from enroll.calib.rigfile import CalibrationError, read_rig
-from enroll.dataset import ObjectDir, list_objects
+from enroll.dataset import ObjectDir, damaged_message, list_objects
 from enroll.errors import StorageError
 
 
@@ -17,6 +17,7 @@ class ObjectSummary:
     sequences: tuple[int, ...]  # indices of complete sequences
     views: int  # over all complete sequences
     interrupted: tuple[int, ...]  # sequences with a leftover .partial folder
+    damaged: tuple[int, ...]  # seq_NNN/ folders whose record or files are unusable
     calibrated: bool  # every complete sequence has T_cam_table
     clouds: int  # complete sequences with cloud.ply
     aligned: bool
@@ -33,15 +34,15 @@ class RootSummary:
 
 
 def summarize_object(obj: ObjectDir) -> ObjectSummary:
-    rec = obj.record()
+    try:
+        rec = obj.record()
+        rec_problem = None
+    except StorageError as e:  # shown as a step to take, beside what else the object has
+        rec, rec_problem = None, str(e)
     expected_sequences = rec.sequences if rec else 3
-    seqs = obj.sequences()
-    records = []
-    for s in seqs:
-        try:
-            records.append(s.record())
-        except StorageError:
-            continue
+    scan = obj.scan()
+    seqs = scan.complete
+    records = [s.record() for s in seqs]
     interrupted = tuple(
         int(p.name[4:7]) for p in sorted(obj.path.glob("seq_[0-9][0-9][0-9].partial"))
     )
@@ -49,12 +50,12 @@ def summarize_object(obj: ObjectDir) -> ObjectSummary:
     clouds = sum((s.path / "cloud.ply").exists() for s in seqs)
     aligned = (obj.path / "alignment.json").exists()
     model = (obj.path / "model.ply").exists()
-    missing: list[str] = []
-    if len(seqs) < expected_sequences:
-        flag = " --resume" if seqs or interrupted else ""
-        missing.append(
-            f"{expected_sequences - len(seqs)} sequence(s): enroll capture --object {obj.name}{flag}"
-        )
+    missing: list[str] = [] if rec_problem is None else [f"repair: {rec_problem}"]
+    missing += [f"repair: {damaged_message(obj, seq, problem)}" for seq, problem in scan.damaged]
+    absent = expected_sequences - len(seqs) - len(scan.damaged)
+    if absent > 0:
+        flag = " --resume" if seqs or interrupted or scan.damaged else ""
+        missing.append(f"{absent} sequence(s): enroll capture --object {obj.name}{flag}")
     if seqs and not calibrated:
         missing.append("calibration: enroll calibrate, then capture again with --overwrite")
     elif seqs and clouds < len(seqs):
@@ -67,6 +68,7 @@ def summarize_object(obj: ObjectDir) -> ObjectSummary:
         sequences=tuple(s.index for s in seqs),
         views=sum(len(r.views) for r in records),
         interrupted=interrupted,
+        damaged=tuple(seq.index for seq, _ in scan.damaged),
         calibrated=calibrated,
         clouds=clouds,
         aligned=aligned,

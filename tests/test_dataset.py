@@ -76,17 +76,89 @@ def test_sequence_record_round_trips_through_json(tmp_path: Path) -> None:
     np.testing.assert_array_equal(back.T_cam_table_array, np.eye(4))
 
 
+def _write_views(seq_path: Path, rec: SequenceRecord) -> None:
+    """Tiny stand-ins for the image files `rec` lists (their existence is what is checked)."""
+    img = np.zeros((4, 4), np.uint8)
+    for name in [*rec.background.values()] + [
+        f for v in rec.views for f in (v.color, v.depth, v.mask)
+    ]:
+        write_png(seq_path / name, img)
+
+
+def _complete_sequence(obj: ObjectDir, index: int) -> Path:
+    part = obj.partial(index)
+    part.path.mkdir(parents=True)
+    part.write_record(_record())
+    _write_views(part.path, _record())
+    return obj.commit_partial(index).path
+
+
 def test_only_renamed_complete_sequences_count(tmp_path: Path) -> None:
     obj = ObjectDir(tmp_path, "thing")
     obj.write_record(ObjectRecord("thing", 1))
     part = obj.partial(0)
     part.path.mkdir(parents=True)
     part.write_record(_record())
+    _write_views(part.path, _record())
     assert obj.sequences() == []  # a .partial folder is never complete
     obj.commit_partial(0)
     assert [s.index for s in obj.sequences()] == [0]
     assert not part.path.exists()
     assert [o.name for o in list_objects(tmp_path)] == ["thing"]
+
+
+@pytest.mark.parametrize(
+    "damage, phrase",
+    [
+        (lambda p: (p / "color" / "001.png").unlink(), "missing file .*color/001.png"),
+        (lambda p: (p / "background" / "depth.png").unlink(), "missing file .*depth.png"),
+        (lambda p: (p / "sequence.json").write_text('{"complete": true, "vi'), "cannot read"),
+        (lambda p: (p / "sequence.json").unlink(), "missing file .*sequence.json"),
+        (lambda p: _drop_key(p / "sequence.json", "camera"), "sequence.json .* no 'camera'"),
+        (
+            lambda p: (p / "sequence.json").write_text("[1, 2]"),
+            "sequence.json is not a valid sequence record",
+        ),
+    ],
+)
+def test_a_damaged_sequence_is_an_error_naming_the_file_not_left_out(
+    tmp_path: Path, damage, phrase: str
+) -> None:
+    obj = ObjectDir(tmp_path, "thing")
+    obj.write_record(ObjectRecord("thing", 1))
+    _complete_sequence(obj, 0)
+    damage(_complete_sequence(obj, 1))
+    assert obj.sequence(0).is_complete and not obj.sequence(1).is_complete
+    with pytest.raises(StorageError, match=f"seq_001 of thing is damaged: .*{phrase}"):
+        obj.sequences()
+    scan = obj.scan()
+    assert [s.index for s in scan.complete] == [0]
+    assert [s.index for s, _ in scan.damaged] == [1]
+
+
+def _drop_key(f: Path, key: str) -> None:
+    import json
+
+    d = json.loads(f.read_text())
+    del d[key]
+    f.write_text(json.dumps(d))
+
+
+@pytest.mark.parametrize(
+    "field, value", [("class_id", "7"), ("class_id", 1.5), ("class_id", True), ("sequences", None)]
+)
+def test_an_object_record_with_a_field_of_the_wrong_type_is_refused(
+    tmp_path: Path, field: str, value: object
+) -> None:
+    import json
+
+    obj = ObjectDir(tmp_path, "thing")
+    obj.write_record(ObjectRecord("thing", 1))
+    d = json.loads((obj.path / "object.json").read_text())
+    d[field] = value
+    (obj.path / "object.json").write_text(json.dumps(d))
+    with pytest.raises(StorageError, match=f"object.json is not a valid object record: {field}"):
+        obj.record()
 
 
 def test_png_round_trips_rgb_depth_and_mask(tmp_path: Path) -> None:

@@ -26,14 +26,20 @@ from enroll.dataset import (
     ObjectRecord,
     SequenceRecord,
     ViewRecord,
+    damaged_message,
     list_objects,
     write_json,
     write_png,
 )
 from enroll.devices.base import GroundTruthCamera, RGBDFrame, Rig
 from enroll.errors import DeviceError, InvalidInputError, StorageError
+from enroll.fileio import writer_lock
 
 log = logging.getLogger(__name__)
+
+
+MAX_SEQUENCES = 1000  # seq_000 .. seq_999
+MAX_VIEWS = 1000  # 000.png .. 999.png
 
 
 @dataclass(frozen=True)
@@ -57,10 +63,18 @@ class CaptureConfig:
     mask: MaskConfig = field(default_factory=MaskConfig)
     settle: SettleConfig = field(default_factory=SettleConfig)
     notes: str = ""
+    replace_damaged: bool = False  # the user agreed that --resume replaces damaged seq_NNN/
 
     def __post_init__(self) -> None:
         if self.sequences < 1 or self.views < 1:
             raise InvalidInputError("--sequences and --views must be at least 1")
+        # The layout numbers sequences and views with three digits (seq_NNN/, NNN.png); the
+        # count is also kept in object.json, so an absurd one must be refused before anything.
+        if self.sequences > MAX_SEQUENCES or self.views > MAX_VIEWS:
+            raise InvalidInputError(
+                f"--sequences must be at most {MAX_SEQUENCES} and --views at most {MAX_VIEWS} "
+                f"(got {self.sequences} and {self.views})"
+            )
         if self.resume and self.overwrite:
             raise InvalidInputError("--resume and --overwrite exclude each other")
         if not self.turn_timeout_s > 0:
@@ -101,18 +115,32 @@ class _Silent:
         pass
 
 
-def plan_sequences(obj: ObjectDir, config: CaptureConfig) -> tuple[list[int], list[int]]:
-    """(indices to capture, indices already complete) for this run, or StorageError."""
-    done = [s.index for s in obj.sequences() if s.index < config.sequences]
+@dataclass(frozen=True)
+class CapturePlan:
+    """What a run will do: capture `todo`, keep `done`; `damaged` are `seq_NNN/` folders among
+    `todo` that hold views but cannot be read (their folders are replaced only once the user has
+    agreed: `run_capture`'s `confirm`)."""
+
+    todo: tuple[int, ...]
+    done: tuple[int, ...]
+    damaged: tuple[tuple[int, str], ...] = ()
+
+
+def plan_sequences(obj: ObjectDir, config: CaptureConfig) -> CapturePlan:
+    """This run's plan, or StorageError when it would replace complete sequences unasked."""
     if config.overwrite:
-        return list(range(config.sequences)), []
-    if done and not config.resume:
+        return CapturePlan(tuple(range(config.sequences)), ())
+    scan = obj.scan()
+    done = tuple(s.index for s in scan.complete if s.index < config.sequences)
+    damaged = tuple((s.index, why) for s, why in scan.damaged if s.index < config.sequences)
+    if (done or damaged) and not config.resume:
+        what = f"complete sequence(s) {', '.join(map(str, done))}" if done else "sequences"
         raise StorageError(
-            f"object '{obj.name}' already has complete sequence(s) {', '.join(map(str, done))} "
-            f"in {obj.path}; use --resume to capture the missing ones or --overwrite to start again"
+            f"object '{obj.name}' already has {what} in {obj.path}; use --resume to capture the "
+            "missing ones or --overwrite to start again"
         )
-    todo = [i for i in range(config.sequences) if i not in done]
-    return todo, done
+    todo = tuple(i for i in range(config.sequences) if i not in done)
+    return CapturePlan(todo, done, damaged)
 
 
 def _next_class_id(root: Path) -> int:
@@ -163,9 +191,21 @@ def capture_object(
     place when complete, so an interrupted run leaves no sequence marked complete and `resume`
     carries on at the first incomplete one.
     """
-    progress = progress or _Silent()
     obj = ObjectDir(config.root, config.object)
-    todo, done = plan_sequences(obj, config)
+    # One writer per object folder, taken before anything in it is read or deleted (a second
+    # capture used to delete the first's .partial and mark sequences complete without views).
+    with writer_lock(obj.path, "enroll capture"):
+        return _capture_locked(rig, config, obj, progress or _Silent())
+
+
+def _capture_locked(
+    rig: Rig, config: CaptureConfig, obj: ObjectDir, progress: CaptureProgress
+) -> CaptureResult:
+    plan = plan_sequences(obj, config)
+    if plan.damaged and not config.replace_damaged:
+        index, why = plan.damaged[0]
+        raise StorageError(damaged_message(obj, obj.sequence(index), why))
+    todo, done = plan.todo, plan.done
     if not todo:
         log.info("all %d sequences of %s are complete", config.sequences, obj.name)
         return CaptureResult(obj.path, (), tuple(done))
