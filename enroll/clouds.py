@@ -216,31 +216,57 @@ def _view_from_disk(
     return view_cloud(seq.load_color(view), depth_m, seq.load_mask(view), intr, T_plate_cam, config)
 
 
-def write_cloud(path: Path, cloud: o3d.geometry.PointCloud) -> Path:
-    """Binary PLY: float32 positions and normals, uchar colours. Whole or not at all: written to
-    a temporary file, read back (open3d's writer does not report a short write on a full disk)
-    and only then renamed over `path`; on any failure the old file stays and StorageError
-    names `path`."""
-    n = len(cloud.points)
-    t = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.asarray(cloud.points, dtype=np.float32)))
+def ply_bytes(cloud: o3d.geometry.PointCloud) -> bytes:
+    """The whole binary little-endian PLY of `cloud`: float32 x y z (and nx ny nz when it has
+    normals), uchar red green blue (when it has colours), one vertex element, no faces."""
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
     if cloud.has_normals():
-        t.point.normals = o3d.core.Tensor(np.asarray(cloud.normals, dtype=np.float32))
+        fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
+    if cloud.has_colors():
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    rows = np.empty(len(cloud.points), dtype=fields)
+    for i, name in enumerate("xyz"):
+        rows[name] = np.asarray(cloud.points)[:, i]
+    if cloud.has_normals():
+        for i, name in enumerate(("nx", "ny", "nz")):
+            rows[name] = np.asarray(cloud.normals)[:, i]
     if cloud.has_colors():
         rgb = np.clip(np.round(np.asarray(cloud.colors) * 255.0), 0, 255).astype(np.uint8)
-        t.point.colors = o3d.core.Tensor(rgb)
+        for i, name in enumerate(("red", "green", "blue")):
+            rows[name] = rgb[:, i]
+    kind = {"<f4": "float", "u1": "uchar"}
+    header = (
+        "ply\nformat binary_little_endian 1.0\ncomment Created by enroll\n"
+        f"element vertex {len(rows)}\n"
+        + "".join(f"property {kind[t]} {name}\n" for name, t in fields)
+        + "end_header\n"
+    )
+    return header.encode("ascii") + rows.tobytes()
+
+
+def write_cloud(path: Path, cloud: o3d.geometry.PointCloud) -> Path:
+    """Binary PLY (`ply_bytes`), whole or not at all: written to a temporary file, checked
+    (its size, then its point count as open3d reads it back) and only then renamed over `path`.
+    On a full disk or any other failure the old file stays and StorageError names `path`.
+    (open3d's own writer reported success on a full disk, one vertex message per lost vertex,
+    and its reader takes a truncated file's point count from the header.)"""
     path = Path(path)
+    data = ply_bytes(cloud)
+    n = len(cloud.points)
 
     def reads_back(tmp: Path) -> None:
-        back = o3d.t.io.read_point_cloud(str(tmp), format="ply")
-        got = 0 if back.is_empty() else len(back.point.positions)
-        if got != n:
+        size = tmp.stat().st_size
+        got = (
+            len(o3d.io.read_point_cloud(str(tmp), format="ply").points) if size == len(data) else 0
+        )
+        if size != len(data) or got != n:
             raise StorageError(
-                f"cannot write {path}: {got} of {n} points read back (is the disk full?)"
+                f"cannot write {path}: {size} of {len(data)} bytes, {got} of {n} points read back"
             )
 
     with atomic_path(path, check=reads_back) as tmp:
-        if not o3d.t.io.write_point_cloud(str(tmp), t):
-            raise StorageError(f"cannot write {path}")
+        with open(tmp, "wb") as f:
+            f.write(data)
     return path
 
 

@@ -19,6 +19,7 @@ import numpy as np
 
 from enroll.devices.base import Board
 from enroll.errors import InvalidInputError, StorageError
+from enroll.fileio import atomic_path
 
 #: the marker dictionaries a board may use (name -> cv2.aruco constant).
 DICTIONARIES: dict[str, int] = {
@@ -163,9 +164,8 @@ def write_board_image(
     img, _ = board_image(spec, px_per_m)
     path = Path(path)
     dpi = px_per_m * 0.0254
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        Image.fromarray(img).save(path, format="PNG", dpi=(dpi, dpi))
-    except OSError as e:
-        raise StorageError(f"cannot write {path}: {e.strerror or e}") from e
+    if path.is_dir():
+        raise StorageError(f"--board-image {path} is a folder: give the PNG file to write")
+    with atomic_path(path, suffix=".png") as tmp:  # whole or not at all; StorageError
+        Image.fromarray(img).save(tmp, format="PNG", dpi=(dpi, dpi))
     return path

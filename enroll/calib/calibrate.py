@@ -72,18 +72,17 @@ class CalibConfig:
     warn_depth_mm: float = 2.0
 
     def __post_init__(self) -> None:
-        if self.n_angles < 3:
-            raise CalibrationError("n_angles must be at least 3")
-        if not 0 <= self.n_return < self.n_angles:
-            raise CalibrationError("n_return must be between 0 and n_angles - 1")
         if self.min_views < 3:
             raise CalibrationError("min_views must be at least 3")
         if self.n_angles < self.min_views:
-            # Caught here, not after the turn, as "board found in only n views".
+            # Caught here, not after the turn, as "board found in only n views"; and before
+            # the checks of parameters the user never gives (n_return), which --angles decides.
             raise CalibrationError(
-                f"{self.n_angles} plate stops are fewer than the {self.min_views} views the fit "
-                "needs: use --angles 12 or more"
+                f"--angles {self.n_angles} is too few: the fit needs the board in at least "
+                f"{self.min_views} views, so use --angles {self.min_views} or more"
             )
+        if not 0 <= self.n_return < self.n_angles:
+            raise CalibrationError("n_return must be between 0 and n_angles - 1")
         if self.board_thickness_m < 0:
             raise CalibrationError("board_thickness_m cannot be negative")
 

@@ -143,7 +143,8 @@ def plan_sequences(obj: ObjectDir, config: CaptureConfig) -> CapturePlan:
     return CapturePlan(todo, done, damaged)
 
 
-def _next_class_id(root: Path) -> int:
+def next_class_id(root: Path) -> int:
+    """One more than the largest class id under `root` (reads, so checks, every object.json)."""
     ids = [rec.class_id for o in list_objects(root) if (rec := o.record()) is not None]
     return max(ids, default=0) + 1
 
@@ -214,7 +215,7 @@ def _capture_locked(
         obj.write_record(
             ObjectRecord(
                 name=obj.name,
-                class_id=_next_class_id(config.root),
+                class_id=next_class_id(config.root),
                 notes=config.notes,
                 sequences=config.sequences,
             )

@@ -13,6 +13,7 @@ from enroll.capture.capture import (
     CaptureProgress,
     CaptureResult,
     capture_object,
+    next_class_id,
     plan_sequences,
 )
 from enroll.dataset import ObjectDir, damaged_message, ensure_writable
@@ -67,6 +68,7 @@ def run_capture(
     with writer_lock(obj.path, "enroll capture"):
         # Refuse before touching hardware, not after the person has placed the object.
         plan = plan_sequences(obj, config)
+        next_class_id(config.root)  # a broken object.json is refused before the rig moves
         if plan.damaged:
             config = replace(config, replace_damaged=_agreed(obj, plan, confirm))
         rig = make_rig(opts, ask, config.object)

@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from enroll.errors import InvalidInputError, StorageError
+from enroll.fileio import describe_os_error, write_text_atomic
 
 log = logging.getLogger(__name__)
 
@@ -49,16 +50,22 @@ class BopResult:
 
 
 def _write_json(path: Path, data) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
+    """Whole or not at all (fileio; creates the folder); OSError -> StorageError naming it."""
     # bop_toolkit's inout.save_json writes keys sorted; numbers as plain JSON numbers
-    path.write_text(json.dumps(data, indent=2, sort_keys=True))
+    write_text_atomic(path, json.dumps(data, indent=2, sort_keys=True))
+
+
+def _make_folder(path: Path) -> None:
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise StorageError(f"cannot write to {path}: {describe_os_error(e)}") from e
 
 
 def _png(path: Path, img: np.ndarray) -> None:
     from enroll.dataset import write_png
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_png(path, img)
+    write_png(path, img)  # whole or not at all, the folder created
 
 
 def bbox_xywh(mask: np.ndarray) -> list[int]:
@@ -73,8 +80,7 @@ def bbox_xywh(mask: np.ndarray) -> list[int]:
 
 def write_ply_mm(path: Path, points_m: np.ndarray, normals: np.ndarray, colors: np.ndarray) -> None:
     """ASCII PLY in millimetres with normals and uchar colours (what bop_toolkit's
-    inout.load_ply reads), and an empty face list."""
-    path.parent.mkdir(parents=True, exist_ok=True)
+    inout.load_ply reads), and an empty face list. Whole or not at all (fileio)."""
     n = len(points_m)
     head = (
         "ply\nformat ascii 1.0\ncomment enroll model cloud, millimetres\n"
@@ -88,7 +94,7 @@ def write_ply_mm(path: Path, points_m: np.ndarray, normals: np.ndarray, colors: 
         f"{p[0]:.4f} {p[1]:.4f} {p[2]:.4f} {q[0]:.5f} {q[1]:.5f} {q[2]:.5f} {c[0]} {c[1]} {c[2]}"
         for p, q, c in zip(points_m * 1000.0, normals, rgb)
     ]
-    path.write_text(head + "\n".join(rows) + ("\n" if rows else ""))
+    write_text_atomic(path, head + "\n".join(rows) + ("\n" if rows else ""))
 
 
 def models_info(points_mm: np.ndarray, spec) -> dict:
@@ -175,7 +181,7 @@ def export_bop(
         if not overwrite:
             raise InvalidInputError(f"{out} is not empty: --overwrite to replace it")
         shutil.rmtree(out)
-    out.mkdir(parents=True, exist_ok=True)
+    _make_folder(out)
     obj_id = src.class_id
 
     # the model, millimetres

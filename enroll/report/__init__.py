@@ -11,7 +11,6 @@ alignment's per-sequence registration figures. Plots are matplotlib (Agg, no dis
 from __future__ import annotations
 
 import html
-import json
 import logging
 import string
 from pathlib import Path
@@ -20,6 +19,7 @@ import h5py
 import numpy as np
 
 from enroll.errors import StorageError
+from enroll.fileio import atomic_path, write_text_atomic, writer_lock
 
 log = logging.getLogger(__name__)
 
@@ -34,6 +34,15 @@ def _plt():
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def _save(fig, out: Path) -> None:
+    """Write a figure as PNG whole or not at all (fileio), and free it either way."""
+    try:
+        with atomic_path(out) as tmp:
+            fig.savefig(tmp, dpi=80, format="png")
+    finally:
+        _plt().close(fig)
 
 
 def load_fields(folder: Path, split: str, fields=SMALL_FIELDS) -> dict[str, np.ndarray]:
@@ -94,8 +103,7 @@ def _samples_grid(folder: Path, out: Path, length_m: float, n: int = 12) -> None
             f"{split} #{int(s['index'])}  occ {float(s['occlusion']) * 100:.0f}%", fontsize=8
         )
     fig.tight_layout()
-    fig.savefig(out, dpi=80)
-    plt.close(fig)
+    _save(fig, out)
 
 
 def _view_dirs(R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -120,8 +128,7 @@ def _sphere(train: dict, val: dict, out: Path) -> None:
     ax.set_zlabel("z")
     ax.legend(loc="upper left")
     fig.tight_layout()
-    fig.savefig(out, dpi=80)
-    plt.close(fig)
+    _save(fig, out)
 
 
 def inplane_deg(source: np.ndarray, rotations_per_view: int) -> np.ndarray:
@@ -142,8 +149,7 @@ def _histograms(train: dict, val: dict, rotations_per_view: int, out: Path) -> N
     b.hist(occ * 100, bins=np.linspace(0, 50, 11), color="tab:red")
     b.set_xlabel("occlusion [%]")
     fig.tight_layout()
-    fig.savefig(out, dpi=80)
-    plt.close(fig)
+    _save(fig, out)
 
 
 def _split(train: dict, val: dict, views: int, out: Path) -> str:
@@ -165,8 +171,7 @@ def _split(train: dict, val: dict, views: int, out: Path) -> str:
     ax.set_xticklabels(order[:: max(1, len(x) // 20)], fontsize=7)
     ax.legend()
     fig.tight_layout()
-    fig.savefig(out, dpi=80)
-    plt.close(fig)
+    _save(fig, out)
     nv = len(set(per["val"]))
     return (
         f"{len(per['train'])} train and {len(per['val'])} val samples; "
@@ -195,8 +200,7 @@ def _masks(root: Path, name: str, out: Path) -> None:
         ax.set_title(f"{seq.path.name} view 0", fontsize=9)
         ax.axis("off")
     fig.tight_layout()
-    fig.savefig(out, dpi=80)
-    plt.close(fig)
+    _save(fig, out)
 
 
 def _alignment(root: Path, name: str, out: Path) -> tuple[str, str, str]:
@@ -235,8 +239,7 @@ def _alignment(root: Path, name: str, out: Path) -> tuple[str, str, str]:
     b.bar(names, rmse, color="tab:purple")
     b.set_ylabel("inlier RMSE [mm]")
     fig.tight_layout()
-    fig.savefig(out, dpi=80)
-    plt.close(fig)
+    _save(fig, out)
     return rec.symmetry.describe(), str(rec.reference), "\n".join(rows)
 
 
@@ -246,51 +249,54 @@ def write_report(
     """Write <out or root/report/name>/index.html and its pictures; returns the page's path.
     shards: the object's shard folder (default <root>/shards/<name>)."""
     import enroll
-    from enroll.dataset import now_iso
+    from enroll.dataset import now_iso, read_json
 
     folder = shards if shards is not None else root / "shards" / name
     if not (folder / "manifest.json").exists():
         raise StorageError(
             f"{folder} holds no finished shards: run enroll synthesize --object {name} first"
         )
-    manifest = json.loads((folder / "manifest.json").read_text())
+    manifest = read_json(folder / "manifest.json")
     d = out if out is not None else root / "report" / name
-    d.mkdir(parents=True, exist_ok=True)
-    train, val = load_fields(folder, "train"), load_fields(folder, "val")
-    # axes a third of the object's distance-scaled crop: from its model cloud if there is one
-    length = 0.05
-    model = root / name / "model.ply"
-    if model.exists():
-        import open3d as o3d
+    if d.exists() and not d.is_dir():
+        raise StorageError(f"{d} is not a folder")
+    with writer_lock(d, "enroll report"):
+        train, val = load_fields(folder, "train"), load_fields(folder, "val")
+        # axes a third of the object's distance-scaled crop: from its model cloud if there is one
+        length = 0.05
+        model = root / name / "model.ply"
+        if model.exists():
+            import open3d as o3d
 
-        pts = np.asarray(o3d.io.read_point_cloud(str(model)).points)
-        if len(pts):
-            length = float(np.ptp(pts, axis=0).max()) * 0.5
-    _samples_grid(folder, d / "samples.png", length)
-    _sphere(train, val, d / "sphere.png")
-    _histograms(train, val, int(manifest.get("rotations_per_view", 1)), d / "histograms.png")
-    split_text = _split(train, val, int(manifest.get("views", 0)), d / "split.png")
-    _masks(root, name, d / "masks.png")
-    symmetry, reference, table = _alignment(root, name, d / "alignment.png")
-    n = manifest.get("samples", {})
-    values = {
-        "object": html.escape(name),
-        "summary": html.escape(
-            f"{n.get('train', 0)} train + {n.get('val', 0)} val pose samples, crop "
-            f"{manifest.get('crop_size')} px, {manifest.get('views')} source views × "
-            f"{manifest.get('rotations_per_view')} in-plane rotations, split by "
-            f"{manifest.get('split_by')}"
-        ),
-        "split_text": html.escape(split_text),
-        "symmetry": html.escape(symmetry),
-        "reference": html.escape(reference),
-        "alignment_table": table,
-        "version": html.escape(getattr(enroll, "__version__", "")),
-        "created": html.escape(now_iso()),
-        "shards": html.escape(str(folder)),
-    }
-    page = string.Template((TEMPLATE_DIR / "index.html").read_text()).substitute(values)
-    (d / "index.html").write_text(page)
-    (d / "report.css").write_text((TEMPLATE_DIR / "report.css").read_text())
+            pts = np.asarray(o3d.io.read_point_cloud(str(model)).points)
+            if len(pts):
+                length = float(np.ptp(pts, axis=0).max()) * 0.5
+        _samples_grid(folder, d / "samples.png", length)
+        _sphere(train, val, d / "sphere.png")
+        _histograms(train, val, int(manifest.get("rotations_per_view", 1)), d / "histograms.png")
+        split_text = _split(train, val, int(manifest.get("views", 0)), d / "split.png")
+        _masks(root, name, d / "masks.png")
+        symmetry, reference, table = _alignment(root, name, d / "alignment.png")
+        n = manifest.get("samples", {})
+        values = {
+            "object": html.escape(name),
+            "summary": html.escape(
+                f"{n.get('train', 0)} train + {n.get('val', 0)} val pose samples, crop "
+                f"{manifest.get('crop_size')} px, {manifest.get('views')} source views × "
+                f"{manifest.get('rotations_per_view')} in-plane rotations, split by "
+                f"{manifest.get('split_by')}"
+            ),
+            "split_text": html.escape(split_text),
+            "symmetry": html.escape(symmetry),
+            "reference": html.escape(reference),
+            "alignment_table": table,
+            "version": html.escape(getattr(enroll, "__version__", "")),
+            "created": html.escape(now_iso()),
+            "shards": html.escape(str(folder)),
+        }
+        page = string.Template((TEMPLATE_DIR / "index.html").read_text()).substitute(values)
+        # the stylesheet first: a page is never left pointing at a missing or older one
+        write_text_atomic(d / "report.css", (TEMPLATE_DIR / "report.css").read_text())
+        write_text_atomic(d / "index.html", page)
     log.info("wrote %s", d / "index.html")
     return d / "index.html"

@@ -21,7 +21,8 @@ import glob
 import logging
 import os
 import shutil
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,6 +31,7 @@ import numpy as np
 from enroll.dataset import now_iso, read_json, read_png, write_json, write_png
 from enroll.devices.base import Intrinsics
 from enroll.errors import InvalidInputError, StorageError
+from enroll.fileio import describe_os_error, writer_lock
 
 log = logging.getLogger(__name__)
 
@@ -105,15 +107,32 @@ def _next_index(root: Path) -> int:
 
 
 def _write_scene(root: Path, index: int, files: dict[str, np.ndarray], meta: dict) -> Path:
+    """Write one scene as `.partial` and rename it into place; call it holding the lock."""
     final = root / FOLDER / f"scene_{index:05d}"
     tmp = final.with_name(final.name + ".partial")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
+    try:
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+    except OSError as e:
+        raise StorageError(f"cannot write to {final.parent}: {describe_os_error(e)}") from e
     for name, img in files.items():
         write_png(tmp / name, img)
     write_json(tmp / "scene.json", {**meta, "created": now_iso(), "format_version": FORMAT_VERSION})
-    os.replace(tmp, final)
+    try:
+        os.replace(tmp, final)
+    except OSError as e:
+        raise StorageError(f"cannot move {tmp} into place: {describe_os_error(e)}") from e
     return final
+
+
+@contextmanager
+def _writing(root: Path, what: str) -> Iterator[None]:
+    """Hold <root>/backgrounds/'s writer lock: two runs would pick the same scene numbers."""
+    root = Path(root)
+    if root.exists() and not root.is_dir():
+        raise InvalidInputError(f"--root {root} is not a folder")
+    with writer_lock(root / FOLDER, what):
+        yield
 
 
 # ---------------------------------------------------------------- rendering
@@ -132,6 +151,14 @@ class RenderConfig:
     tote_m: tuple[float, float, float] = (0.60, 0.40, 0.20)
     items: tuple[int, int] = (4, 12)
     noise: bool = True
+
+    def __post_init__(self) -> None:
+        if self.width < 1 or self.height < 1:
+            raise InvalidInputError(
+                f"--width and --height must be positive (got {self.width}x{self.height})"
+            )
+        if not (self.fx > 0 and self.depth_scale > 0 and self.height_m > 0):
+            raise InvalidInputError("fx, depth_scale and height_m must be positive")
 
 
 def _albedo(rgb: np.ndarray, period: float, phase: np.ndarray):
@@ -257,13 +284,14 @@ def render_backgrounds(
     """Render `n` more tote scenes into <root>/backgrounds/; returns their folders."""
     if n < 1:
         raise InvalidInputError("--n must be at least 1")
-    start = _next_index(root)
     out = []
-    for i in range(n):
-        files, meta = render_scene(config, seed * 1_000_003 + start + i)
-        out.append(_write_scene(root, start + i, files, meta))
-        if progress is not None:
-            progress(i + 1, n)
+    with _writing(root, "enroll backgrounds render"):
+        start = _next_index(root)
+        for i in range(n):
+            files, meta = render_scene(config, seed * 1_000_003 + start + i)
+            out.append(_write_scene(root, start + i, files, meta))
+            if progress is not None:
+                progress(i + 1, n)
     return out
 
 
@@ -289,27 +317,30 @@ def add_backgrounds(
             f"{len(images)} scene images but {len(lab)} label maps match {labels!r}: "
             "give one label map per image"
         )
-    start = _next_index(root)
     out = []
-    for i, p in enumerate(images):
-        bgr = cv2.imread(str(p), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise InvalidInputError(f"cannot read image {p}")
-        files = {"color.png": cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)}
-        if lab:
-            lm = cv2.imread(lab[i], cv2.IMREAD_UNCHANGED)
-            if lm is None or lm.ndim != 2 or lm.shape != bgr.shape[:2]:
-                raise InvalidInputError(f"{lab[i]} is not a one-channel label map of {p}'s size")
-            files["label.png"] = lm.astype(np.uint16)
-        meta = {
-            "width": bgr.shape[1],
-            "height": bgr.shape[0],
-            "K": None,
-            "depth_scale": 0.001,
-            "classes": {str(k): v for k, v in (classes or {}).items()},
-            "source": f"added from {p}",
-        }
-        out.append(_write_scene(root, start + i, files, meta))
-        if progress is not None:
-            progress(i + 1, len(images))
+    with _writing(root, "enroll backgrounds add"):
+        start = _next_index(root)
+        for i, p in enumerate(images):
+            bgr = cv2.imread(str(p), cv2.IMREAD_COLOR)
+            if bgr is None:
+                raise InvalidInputError(f"cannot read image {p}")
+            files = {"color.png": cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)}
+            if lab:
+                lm = cv2.imread(lab[i], cv2.IMREAD_UNCHANGED)
+                if lm is None or lm.ndim != 2 or lm.shape != bgr.shape[:2]:
+                    raise InvalidInputError(
+                        f"{lab[i]} is not a one-channel label map of {p}'s size"
+                    )
+                files["label.png"] = lm.astype(np.uint16)
+            meta = {
+                "width": bgr.shape[1],
+                "height": bgr.shape[0],
+                "K": None,
+                "depth_scale": 0.001,
+                "classes": {str(k): v for k, v in (classes or {}).items()},
+                "source": f"added from {p}",
+            }
+            out.append(_write_scene(root, start + i, files, meta))
+            if progress is not None:
+                progress(i + 1, len(images))
     return out

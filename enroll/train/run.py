@@ -21,7 +21,8 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from enroll import metrics
-from enroll.errors import InvalidInputError
+from enroll.errors import InvalidInputError, StorageError
+from enroll.fileio import atomic_path
 from enroll.shards import PoseShards
 from enroll.train.config import TrainConfig
 from enroll.train.model import PoseNet, pose_loss
@@ -144,6 +145,25 @@ def _predict(net, loader) -> tuple[np.ndarray, np.ndarray]:
     return out_xy, out_q
 
 
+def save_checkpoint(path: Path, checkpoint: dict) -> None:
+    """torch.save `checkpoint` to `path` whole or not at all (fileio), read back before the
+    rename: PyTorch's zip writer reports a full disk as a RuntimeError, not an OSError."""
+
+    def loads(tmp: Path) -> None:
+        try:
+            back = torch.load(tmp, map_location="cpu", weights_only=False)
+        except (RuntimeError, EOFError, OSError) as e:
+            raise StorageError(f"cannot write {path}: the checkpoint does not read back ({e})")
+        if set(back) != set(checkpoint):
+            raise StorageError(f"cannot write {path}: the checkpoint does not read back whole")
+
+    with atomic_path(path, check=loads) as tmp:
+        try:
+            torch.save(checkpoint, tmp)
+        except RuntimeError as e:
+            raise StorageError(f"cannot write {path}: {str(e).splitlines()[0]}") from e
+
+
 def train(config: TrainConfig, progress: TrainProgress | None = None) -> TrainResult:
     """Train, evaluate, save the checkpoint; see the module doc."""
     t_start = time.perf_counter()
@@ -214,7 +234,8 @@ def train(config: TrainConfig, progress: TrainProgress | None = None) -> TrainRe
             break
 
     ckpt = config.checkpoint if config.checkpoint is not None else folder / "pose_net.pt"
-    torch.save(
+    save_checkpoint(
+        ckpt,
         {
             "state_dict": net.state_dict(),
             "input_size": config.input_size,
@@ -223,7 +244,6 @@ def train(config: TrainConfig, progress: TrainProgress | None = None) -> TrainRe
             "crop_size": crop,
             "epochs": epochs_done,
         },
-        ckpt,
     )
 
     ev = dict(batch_size=128, shuffle=False, num_workers=config.workers)
