@@ -5,7 +5,9 @@
     <root>/rig.json (calibration)
 
 `datasets/README.md` documents every field. A sequence is written into `seq_NNN.partial/` and
-renamed to `seq_NNN/` only after its last view is on disk, so a `seq_NNN/` is always complete.
+renamed to `seq_NNN/` only after its last view is on disk, so a `seq_NNN/` is always complete;
+one whose sequence.json cannot be read or whose listed files are missing is damaged (an edit, a
+lost file), and is an error naming the file wherever sequences are read, never silently left out.
 """
 
 from __future__ import annotations
@@ -390,8 +392,8 @@ def damaged_message(obj: ObjectDir, seq: SequenceDir, problem: str) -> str:
     """One line for a damaged sequence: what is wrong, and how a user proceeds."""
     return (
         f"{seq.path.name} of {obj.name} is damaged: {problem}; restore the file or move "
-        f"{seq.path} away, or capture it again (enroll capture --object {obj.name} --resume "
-        "asks before replacing it)"
+        f"{seq.path} away, or capture it again: enroll capture --object {obj.name} --resume "
+        "in a terminal (it asks first), or --overwrite (every sequence)"
     )
 
 

@@ -140,7 +140,7 @@ def test_resume_refuses_to_delete_a_sequence_whose_record_is_garbled(
         capsys, *_capture_args(root, "--sequences", "2", "--views", "3", "--resume")
     )
     assert code == 1 and "Traceback" not in err, (out, err)
-    assert str(f) in " ".join(err.split()) and "--resume asks" in err
+    assert str(f) in " ".join(err.split()) and "--resume in a terminal (it asks first)" in err
     assert sorted((f.parent / "color").iterdir()) == images  # nothing deleted
     assert not (root / "epsom_salts" / "seq_001.partial").exists()
 
