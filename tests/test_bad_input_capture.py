@@ -248,6 +248,8 @@ def test_a_full_disk_during_clouds_keeps_the_old_clouds_byte_identical(
         assert len(clouds) == 3  # two sequences' cloud.ply and model.ply
         before = {p: p.read_bytes() for p in clouds}
         assert all(len(b) > 2 * leave_kb * 1024 for b in before.values())
+        stale = disk / NAME / "seq_000" / ".enroll-tmp-cloud.ply.killed.ply"
+        stale.write_bytes(b"left by a SIGKILLed writer")  # the run removes it, holding the lock
         fill(disk, leave_bytes=leave_kb * 1024)  # 24 KiB: the first cloud is written in part
         err = _one_line_error(*_run(capsys, "clouds", "--object", NAME, "--root", disk))
         assert f"cannot write {disk / NAME / 'seq_000' / 'cloud.ply'}" in err

@@ -147,12 +147,13 @@ def test_resume_refuses_to_delete_a_sequence_whose_record_is_garbled(
 
 def test_resume_replaces_a_damaged_sequence_once_the_user_agrees(root: Path) -> None:
     _garble(root)
+    (root / "epsom_salts" / "alignment.json").write_text("{}")  # aligned before the damage
     config = CaptureConfig(object="epsom_salts", root=root, sequences=2, views=3, resume=True)
     opts = RigOptions(backend="mock", width=160, height=120)
     asked: list[str] = []
     with pytest.raises(StorageError, match="seq_001 of epsom_salts is damaged"):
         run_capture(opts, config, lambda m: None, None, lambda q: asked.append(q) or False)
-    assert asked and "seq_001" in asked[0]
+    assert asked and "seq_001" in asked[0] and "alignment.json" in asked[0]
     run = run_capture(opts, config, lambda m: None, None, lambda q: True)
     assert [s.index for s in run.result.captured] == [1]
     _assert_whole(ObjectDir(root, "epsom_salts"), 2)

@@ -20,7 +20,7 @@ from enroll.dataset import ObjectDir, damaged_message, ensure_writable
 from enroll.devices.base import Camera, Intrinsics
 from enroll.devices.select import RigOptions, make_rig
 from enroll.errors import StorageError
-from enroll.fileio import writer_lock
+from enroll.fileio import remove_stale_temps, writer_lock
 
 log = logging.getLogger(__name__)
 
@@ -87,6 +87,8 @@ def _agreed(obj: ObjectDir, plan: CapturePlan, confirm: Callable[[str], bool] | 
         f"{names} of {obj.name} cannot be read ({plan.damaged[0][1]}); "
         "--resume would delete its views and capture it again"
     )
+    if (obj.path / "alignment.json").exists():
+        question += " (its pose in alignment.json then no longer fits: align again after)"
     if confirm is not None and confirm(question):
         return True
     index, why = plan.damaged[0]
@@ -100,6 +102,7 @@ def build_missing_clouds(obj: ObjectDir) -> tuple[Path, ...]:
     built = []
     with writer_lock(obj.path, "enroll capture"):
         for seq in obj.scan().complete:  # `enroll info` reports a damaged one left alone
+            remove_stale_temps(seq.path)  # a killed cloud writer's
             if (seq.path / CLOUD_FILE).exists() or seq.record().T_cam_table is None:
                 continue
             built.append(write_sequence_cloud(seq))
