@@ -34,6 +34,7 @@ from enroll.capture.volume import WORK_HEIGHT_M, WORK_RADIUS_M
 from enroll.dataset import ObjectDir, SequenceDir, ViewRecord, read_json
 from enroll.devices.base import Intrinsics
 from enroll.errors import EnrollError, StorageError
+from enroll.fileio import atomic_path, remove_stale_temps, writer_lock
 from enroll.geometry import T_cam_plate, inv_T, is_rigid, transform_points
 
 log = logging.getLogger(__name__)
@@ -215,20 +216,57 @@ def _view_from_disk(
     return view_cloud(seq.load_color(view), depth_m, seq.load_mask(view), intr, T_plate_cam, config)
 
 
-def write_cloud(path: Path, cloud: o3d.geometry.PointCloud) -> Path:
-    """Binary PLY: float32 positions and normals, uchar colours."""
-    t = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.asarray(cloud.points, dtype=np.float32)))
+def ply_bytes(cloud: o3d.geometry.PointCloud) -> bytes:
+    """The whole binary little-endian PLY of `cloud`: float32 x y z (and nx ny nz when it has
+    normals), uchar red green blue (when it has colours), one vertex element, no faces."""
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
     if cloud.has_normals():
-        t.point.normals = o3d.core.Tensor(np.asarray(cloud.normals, dtype=np.float32))
+        fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
+    if cloud.has_colors():
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    rows = np.empty(len(cloud.points), dtype=fields)
+    for i, name in enumerate("xyz"):
+        rows[name] = np.asarray(cloud.points)[:, i]
+    if cloud.has_normals():
+        for i, name in enumerate(("nx", "ny", "nz")):
+            rows[name] = np.asarray(cloud.normals)[:, i]
     if cloud.has_colors():
         rgb = np.clip(np.round(np.asarray(cloud.colors) * 255.0), 0, 255).astype(np.uint8)
-        t.point.colors = o3d.core.Tensor(rgb)
+        for i, name in enumerate(("red", "green", "blue")):
+            rows[name] = rgb[:, i]
+    kind = {"<f4": "float", "u1": "uchar"}
+    header = (
+        "ply\nformat binary_little_endian 1.0\ncomment Created by enroll\n"
+        f"element vertex {len(rows)}\n"
+        + "".join(f"property {kind[t]} {name}\n" for name, t in fields)
+        + "end_header\n"
+    )
+    return header.encode("ascii") + rows.tobytes()
+
+
+def write_cloud(path: Path, cloud: o3d.geometry.PointCloud) -> Path:
+    """Binary PLY (`ply_bytes`), whole or not at all: written to a temporary file, checked
+    (its size, then its point count as open3d reads it back) and only then renamed over `path`.
+    On a full disk or any other failure the old file stays and StorageError names `path`.
+    (open3d's own writer reported success on a full disk, one vertex message per lost vertex,
+    and its reader takes a truncated file's point count from the header.)"""
     path = Path(path)
-    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
-    if not o3d.t.io.write_point_cloud(str(tmp), t):
-        tmp.unlink(missing_ok=True)
-        raise StorageError(f"cannot write {path}")
-    tmp.replace(path)
+    data = ply_bytes(cloud)
+    n = len(cloud.points)
+
+    def reads_back(tmp: Path) -> None:
+        size = tmp.stat().st_size
+        got = (
+            len(o3d.io.read_point_cloud(str(tmp), format="ply").points) if size == len(data) else 0
+        )
+        if size != len(data) or got != n:
+            raise StorageError(
+                f"cannot write {path}: {size} of {len(data)} bytes, {got} of {n} points read back"
+            )
+
+    with atomic_path(path, check=reads_back) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(data)
     return path
 
 
@@ -334,13 +372,21 @@ def write_object_clouds(
     progress(done, total) counts sequences. Raises EnrollError when the object has no complete
     sequence or one lacks T_cam_table.
     """
-    seqs = obj.sequences()
-    if not seqs:
+    if not obj.path.is_dir():
         raise EnrollError(f"{obj.name} has no complete sequence under {obj.root}")
-    paths = []
-    for i, seq in enumerate(seqs):
-        paths.append(write_sequence_cloud(seq, config=config))
-        if progress is not None:
-            progress(i + 1, len(seqs))
-    aligned = (obj.path / ALIGNMENT_FILE).exists()
-    return ObjectClouds(tuple(paths), write_model_cloud(obj, config=config) if aligned else None)
+    # One writer per object folder: a capture adding sequences, or a second `enroll clouds`,
+    # is refused in one line rather than racing this run's files.
+    with writer_lock(obj.path, "enroll clouds"):
+        seqs = obj.sequences()
+        if not seqs:
+            raise EnrollError(f"{obj.name} has no complete sequence under {obj.root}")
+        remove_stale_temps(obj.path)
+        paths = []
+        for i, seq in enumerate(seqs):
+            remove_stale_temps(seq.path)
+            paths.append(write_sequence_cloud(seq, config=config))
+            if progress is not None:
+                progress(i + 1, len(seqs))
+        aligned = (obj.path / ALIGNMENT_FILE).exists()
+        model = write_model_cloud(obj, config=config) if aligned else None
+    return ObjectClouds(tuple(paths), model)
