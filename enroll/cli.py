@@ -472,9 +472,10 @@ class Align:
     symmetry: str | None = None
     """With --auto: the symmetry in the object frame, e.g. "z:continuous,x:2" or "none"."""
     host: str = "127.0.0.1"
-    """Address the app listens on (another host makes it reachable from the network)."""
+    """Address the app listens on: this machine only. Another (0.0.0.0: every interface) makes
+    it reachable from the network, with a warning."""
     port: int = 8080
-    """Port the app listens on."""
+    """Port the app listens on (0: any free one; the link printed names it)."""
 
     def run(self) -> None:
         from enroll.dataset import ObjectDir
@@ -523,14 +524,19 @@ class Align:
             return
         if self.symmetry is not None:
             raise EnrollError("--symmetry goes with --auto (in the app, use the Symmetry panel)")
+        from enroll.align.access import exposure_warning
         from enroll.align.app import AlignApp
 
         app = AlignApp(obj, self.host, self.port)
-        url = app.start()
-        out.print(f"serving {self.object} at {url}  (Ctrl-C to stop)")
-        if app.restored:
-            out.print(app.restored)
         try:
+            url = app.start()
+            warning = exposure_warning(app.address)
+            if warning:
+                err.print(f"[yellow]warning:[/yellow] {warning}", soft_wrap=True)
+            # soft_wrap: the link (with its token) stays one line a terminal can open
+            out.print(f"serving {self.object} at {url}  (Ctrl-C to stop)", soft_wrap=True)
+            if app.restored:
+                out.print(app.restored)
             import time
 
             while True:

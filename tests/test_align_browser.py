@@ -1,6 +1,6 @@
-"""The alignment app in a real headless Chromium: it loads and connects, Auto-align then Save
-write an alignment.json meeting the bar, a mouse drag on a gizmo's arrow moves that sequence,
-and Undo takes it back."""
+"""The alignment app in a real headless Chromium: it loads and connects through the link with
+its token, Auto-align then Save write an alignment.json meeting the bar, a mouse drag on a
+gizmo's arrow moves that sequence, and Undo takes it back."""
 
 from __future__ import annotations
 
@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 from test_align_capture import epsom  # noqa: F401
 
-from enroll.align.app import GIZMO_SCALE, AlignApp, check_port
+from enroll.align.access import check_address
+from enroll.align.app import GIZMO_SCALE, AlignApp
 from enroll.align.state import read_alignment_file
 from enroll.align.truth import relative_error, true_T_obj_plate
 from enroll.dataset import ObjectDir
@@ -77,7 +78,8 @@ def test_app_auto_align_save_undo_in_chromium(epsom: ObjectDir, tmp_path: Path) 
     url = app.start()
     try:
         with pytest.raises(EnrollError, match="in use"):
-            check_port("127.0.0.1", port)
+            check_address("127.0.0.1", port)
+        assert url == f"http://127.0.0.1:{port}/?token={app.token}"
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
             page = browser.new_page(viewport={"width": 1000, "height": 700})

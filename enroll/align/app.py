@@ -5,19 +5,23 @@ sequence's cloud hangs under its own 6D transform gizmo and moves as it is dragg
 object-frame gizmo sets the object's origin and axes. Buttons (named so for scripts and tests):
 Auto-align, Refine (ICP), Next hypothesis, Undo, Save; a symmetry panel with Detect symmetry,
 Apply symmetry and Preview symmetry. All tabs share the one state; each change is autosaved.
+
+Only the person who started it can connect (a session token in the link, the page's own origin:
+`enroll.align.access`), and the app holds the object folder's writer lock while it runs, so a
+second app or an `align --auto` on the same object is refused.
 """
 
 from __future__ import annotations
 
 import logging
-import socket
 import threading
 import time
-from pathlib import Path
+from contextlib import ExitStack
 
 import numpy as np
 import viser
 
+from enroll.align.access import Address, Gate, check_address, new_token, viser_server
 from enroll.align.auto import (
     LOOP_WARN_DEG,
     ambiguous,
@@ -30,10 +34,10 @@ from enroll.align.auto import (
     propose_symmetry,
 )
 from enroll.align.registration import Prepared, Registration, RegistrationConfig, refine
+from enroll.align.save import hold, save_alignment
 from enroll.align.state import AlignmentState, SequenceFit, restore
 from enroll.align.symmetry import principal_frame
 from enroll.align.views import SequenceData, load_object
-from enroll.clouds import Alignment, write_model_cloud
 from enroll.dataset import ObjectDir
 from enroll.errors import EnrollError, InvalidInputError
 from enroll.geometry import R_from_quat, inv_T, make_T, quat_from_R
@@ -44,17 +48,6 @@ log = logging.getLogger(__name__)
 GIZMO_SCALE = 0.12  # metres: a sequence gizmo's arrow length
 SHOW_POINTS = 40000  # per sequence: what the browser draws (registration uses its own grids)
 _COLOURS = [(230, 80, 60), (60, 160, 230), (90, 200, 90), (220, 180, 40), (180, 90, 220)]
-
-
-def check_port(host: str, port: int) -> None:
-    """EnrollError (one line) when host:port cannot be bound (viser would pick another)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        # as the server will: a port left in TIME_WAIT by a stopped server is free
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind((host, port))
-        except OSError as e:
-            raise EnrollError(f"port {port} on {host} is in use ({e.strerror}): pass --port") from e
 
 
 def _pose(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -78,7 +71,11 @@ def _on_release(cb):
 
 
 class AlignApp:
-    """One object's alignment served on host:port. `start()` returns once serving; `stop()`."""
+    """One object's alignment served on host:port (port 0: any free port; `port` is then the one
+    bound). `start()` returns the link once serving; `stop()`.
+
+    Takes the object folder's writer lock on construction (BusyError naming the holder) and
+    keeps it until `stop()`. token: what a client must present (default: a new random one)."""
 
     def __init__(
         self,
@@ -86,14 +83,23 @@ class AlignApp:
         host: str = "127.0.0.1",
         port: int = 8080,
         config: RegistrationConfig = RegistrationConfig(),
+        token: str | None = None,
     ) -> None:
         self.obj = obj
         self.host, self.port = host, port
         self.config = config
-        self.data: list[SequenceData] = load_object(obj)
-        self.by_name = {d.name: d for d in self.data}
-        self.state = AlignmentState([d.name for d in self.data], self.data[0].name, obj.path)
-        self.restored = restore(self.state)
+        self.token = token if token is not None else new_token()
+        self.address: Address = check_address(host, port)  # before the slow part
+        self._held = ExitStack()
+        self._held.enter_context(hold(obj, "enroll align"))
+        try:
+            self.data: list[SequenceData] = load_object(obj)
+            self.by_name = {d.name: d for d in self.data}
+            self.state = AlignmentState([d.name for d in self.data], self.data[0].name, obj.path)
+            self.restored = restore(self.state)
+        except BaseException:
+            self._held.close()
+            raise
         self._prepared: dict[str, Prepared] = {}
         self._regs: dict[str, Registration] = {}
         self._alt_index: dict[str, int] = {}
@@ -104,8 +110,18 @@ class AlignApp:
     # ---------------------------------------------------------------- lifecycle
 
     def start(self) -> str:
-        check_port(self.host, self.port)
-        self.server = viser.ViserServer(host=self.host, port=self.port, verbose=False)
+        try:
+            self.server = viser_server(
+                Gate(self.token, self.address.loopback), self.host, self.port
+            )
+        except BaseException:
+            self.stop()
+            raise
+        bound = self.server.get_port()
+        if self.port not in (0, bound):  # taken since the check: viser moved to the next one
+            self.stop()
+            raise EnrollError(f"port {self.port} on {self.host} is in use: pass another --port")
+        self.port = bound
         # the scene is a turntable object, tens of centimetres across: start close to it
         top = float(np.percentile(self.data[0].points[:, 2], 95))
         self.server.initial_camera.position = (0.35, -0.35, 0.25 + top)
@@ -116,11 +132,23 @@ class AlignApp:
         self._sync()
         if self.restored:
             self._say(self.restored)
-        return f"http://{self.host}:{self.port}"
+        return self.url
+
+    @property
+    def url(self) -> str:
+        """The link to open, token included (a wildcard host: this machine's loopback)."""
+        host = self.host if self.host not in ("0.0.0.0", "::") else "127.0.0.1"
+        host = f"[{host}]" if ":" in host else host
+        return f"http://{host}:{self.port}/?token={self.token}"
 
     def stop(self) -> None:
-        if self.server is not None:
-            self.server.stop()
+        """Stop serving and release the object folder."""
+        try:
+            if self.server is not None:
+                self.server.stop()
+                self.server = None
+        finally:
+            self._held.close()
 
     def prepared(self) -> dict[str, Prepared]:
         missing = [d for d in self.data if d.name not in self._prepared]
@@ -327,8 +355,7 @@ class AlignApp:
         self._say("undone")
 
     def _save(self) -> None:
-        path = self.state.save()
-        model = write_model_cloud(self.obj, Alignment(self.state.T_obj_plate()))
+        path, model = save_alignment(self.obj, self.state)
         self._say(f"saved {path.name} and {model.name}")
 
     def _center(self) -> None:
@@ -406,4 +433,4 @@ def serve(obj: ObjectDir, host: str = "127.0.0.1", port: int = 8080) -> None:
         app.stop()
 
 
-__all__ = ["AlignApp", "check_port", "serve", "Path"]
+__all__ = ["AlignApp", "serve"]

@@ -22,10 +22,10 @@ from enroll.align.registration import (
     refine,
     register,
 )
+from enroll.align.save import hold, save_alignment
 from enroll.align.state import AlignmentState, SequenceFit
 from enroll.align.symmetry import Detection, Refuted, detect
 from enroll.align.views import SequenceData, load_object
-from enroll.clouds import Alignment, write_model_cloud
 from enroll.dataset import ObjectDir
 from enroll.geometry import inv_T, make_T, quat_from_R, rot_axis, rotation_angle, transform_points
 from enroll.symmetry import SymmetrySpec
@@ -280,9 +280,19 @@ def run_auto(
 ) -> AutoResult:
     """Register, propose (or take) the symmetry, choose the object frame, and save
     alignment.json and model.ply. `symmetry`: the spec text (see enroll.symmetry) in the
-    proposed frame, or None to use what detection finds."""
-    t0 = time.perf_counter()
+    proposed frame, or None to use what detection finds. Holds the object folder's writer lock
+    for the run (BusyError at once while an app or another run has it)."""
     spec = SymmetrySpec.parse(symmetry) if symmetry is not None else None
+    if not save:
+        return _run_auto(obj, spec, config, save)
+    with hold(obj, "enroll align --auto"):
+        return _run_auto(obj, spec, config, save)
+
+
+def _run_auto(
+    obj: ObjectDir, spec: SymmetrySpec | None, config: RegistrationConfig, save: bool
+) -> AutoResult:
+    t0 = time.perf_counter()
     data = load_object(obj)
     state = AlignmentState([d.name for d in data], data[0].name, obj.path)
     state.autosave_enabled = False  # one write at the end
@@ -296,8 +306,7 @@ def run_auto(
     state.set_poses({}, fits_modulo(regs, state))
     loops = loop_closure(prepared, state, config, share=True)
     if save:
-        state.save()
-        write_model_cloud(obj, Alignment(state.T_obj_plate()))
+        save_alignment(obj, state)
     for n, r in regs.items():
         log.info(
             "%s: fitness %.2f, rmse %.2f mm, margin %.3f (%s)",

@@ -119,7 +119,7 @@ def read_alignment_file(path: Path) -> AlignmentRecord:
 
 
 def write_alignment_file(path: Path, record: AlignmentRecord) -> Path:
-    """Atomically (temp file + rename)."""
+    """Whole or not at all (`write_json`: a temporary file of its own, then a rename)."""
     write_json(path, record.to_json())
     return path
 
@@ -167,14 +167,16 @@ class AlignmentState:
     def T_ref(self, name: str) -> np.ndarray:
         return self.snapshot.T_ref[name].copy()
 
-    def T_obj_plate(self) -> dict[str, np.ndarray]:
-        s = self.snapshot
+    def T_obj_plate(self, s: Snapshot | None = None) -> dict[str, np.ndarray]:
+        """Each sequence's plate frame in the object frame, of snapshot `s` (default: now)."""
+        s = self.snapshot if s is None else s
         T_obj_ref = inv_T(s.T_ref_obj)
         return {n: T_obj_ref @ s.T_ref[n] for n in self.names}
 
     def record(self, saved: str = "") -> AlignmentRecord:
+        """The state as alignment.json holds it, all of one snapshot."""
         s = self.snapshot
-        return AlignmentRecord(self.T_obj_plate(), self.reference, dict(s.fits), s.symmetry, saved)
+        return AlignmentRecord(self.T_obj_plate(s), self.reference, dict(s.fits), s.symmetry, saved)
 
     @property
     def can_undo(self) -> bool:
@@ -183,12 +185,13 @@ class AlignmentState:
     # ---------------------------------------------------------- changing
 
     def _change(self, new: Snapshot, amend: bool = False) -> None:
+        # the autosave under the lock too: else a slower thread's older state lands last
         with self._lock:
             if not (amend and self._undo):
                 self._undo.append(self._now)
                 del self._undo[:-UNDO_DEPTH]
             self._now = new
-        self.autosave()
+            self.autosave()
 
     def set_pose(self, name: str, T_ref_s: np.ndarray, fit: SequenceFit | None = None) -> None:
         """Move sequence `name` (the reference stays fixed)."""
@@ -235,7 +238,7 @@ class AlignmentState:
             if not self._undo:
                 return False
             self._now = self._undo.pop()
-        self.autosave()
+            self.autosave()
         return True
 
     def load(self, rec: AlignmentRecord) -> None:
@@ -257,21 +260,30 @@ class AlignmentState:
 
     def autosave(self) -> None:
         """After each change: <object>/alignment.autosave.json (alignment.json is written on
-        Save only, so a file the person has not saved yet, or a malformed one, stays as it is)."""
+        Save only, so a file the person has not saved yet, or a malformed one, stays as it is).
+        Called holding the lock, so the file on disk is always the newest state."""
         if not self.autosave_enabled or self.obj_path is None:
             return
-        try:
-            write_alignment_file(self.obj_path / AUTOSAVE_FILE, self.record(now_iso()))
-        except StorageError as e:
-            log.warning("autosave failed: %s", e)
+        with self._lock:
+            try:
+                write_alignment_file(self.obj_path / AUTOSAVE_FILE, self.record(now_iso()))
+            except StorageError as e:
+                log.warning("autosave failed: %s", e)
 
     def save(self) -> Path:
-        """alignment.json, atomically; the autosave is then redundant and removed."""
+        """alignment.json, whole or not at all; the autosave is then redundant and removed."""
+        self.save_record()
+        return self.obj_path / ALIGNMENT_FILE  # type: ignore[operator]
+
+    def save_record(self) -> AlignmentRecord:
+        """`save`, returning the record written (the state at that moment, for model.ply)."""
         if self.obj_path is None:
             raise EnrollError("this alignment has no object folder to save to")
-        path = write_alignment_file(self.obj_path / ALIGNMENT_FILE, self.record(now_iso()))
-        (self.obj_path / AUTOSAVE_FILE).unlink(missing_ok=True)
-        return path
+        with self._lock:  # no change between the file and the autosave's removal
+            record = self.record(now_iso())
+            write_alignment_file(self.obj_path / ALIGNMENT_FILE, record)
+            (self.obj_path / AUTOSAVE_FILE).unlink(missing_ok=True)
+        return record
 
 
 def restore(state: AlignmentState) -> str | None:
