@@ -33,6 +33,7 @@ from enroll.errors import EnrollError
 from enroll.geometry import make_T
 
 PROTOCOL = f"viser-v{viser.__version__}"
+ROUNDS = 80  # of three clients' bursts of clicks; the old code left a stale file in ~4 %
 
 
 @pytest.fixture(scope="module")
@@ -147,12 +148,13 @@ def test_second_app_and_auto_refused_while_one_runs(app: AlignApp) -> None:
 
 def test_concurrent_undo_and_frame_buttons_keep_the_autosave_whole(app: AlignApp) -> None:
     """Three clients pressing Undo / Z up / Origin at centre and dragging, another reading the
-    autosave: every read parses, and once they stop the file is the state's last word."""
+    autosave: every read parses, and whenever they pause the file is the state's last word (an
+    autosave written outside the state's lock lets an older state land last)."""
     path = app.obj.path / AUTOSAVE_FILE
     for _ in range(5):  # something to undo
         app._guard(app._z_up)
     stop = threading.Event()
-    reads, bad = [0], []
+    reads, bad, stale = [0], [], []
 
     def reader() -> None:
         while not stop.is_set():
@@ -168,25 +170,28 @@ def test_concurrent_undo_and_frame_buttons_keep_the_autosave_whole(app: AlignApp
 
     def drag(k: int, i: int):
         # a gizmo released somewhere new, so that every state differs from the last
-        return lambda: app.state.set_pose("seq_001", make_T(np.eye(3), [0.001 * i, 0.01 * k, 0]))
+        T = make_T(np.eye(3), [0.001 * i, 0.01 * k, 0.0])
+        return lambda: app.state.set_pose("seq_001", T)
 
-    def clicker(k: int) -> None:
-        for i in range(60):
-            action = (app._undo, app._z_up, app._center, drag(k, i))[(i + k) % 4]
+    def clicker(r: int, k: int) -> None:
+        for i in range(4):
+            action = (app._undo, drag(k, 4 * r + i), app._z_up, app._center)[(i + k) % 4]
             app._guard(action)
 
-    threads = [threading.Thread(target=clicker, args=(k,)) for k in range(3)]
     rt = threading.Thread(target=reader)
     rt.start()
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
+    for r in range(ROUNDS):
+        threads = [threading.Thread(target=clicker, args=(r, k)) for k in range(3)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        saved = parse_alignment(json.loads(path.read_text())).T_obj_plate
+        now = app.state.T_obj_plate()
+        if not all(np.allclose(saved[n], T, atol=1e-9) for n, T in now.items()):
+            stale.append(r)
     stop.set()
     rt.join()
     assert reads[0] > 50, reads
     assert not bad, f"{len(bad)} of {reads[0]} reads malformed: {bad[:3]}"
-    saved = parse_alignment(json.loads(path.read_text()))
-    now = app.state.T_obj_plate()
-    for n, T in now.items():
-        np.testing.assert_allclose(saved.T_obj_plate[n], T, atol=1e-9)
+    assert not stale, f"after {len(stale)} of {ROUNDS} rounds the autosave was an older state"
