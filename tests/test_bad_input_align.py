@@ -19,11 +19,12 @@ import time
 from pathlib import Path
 
 import pytest
-from disks import small_disk
+from disks import fill, small_disk
 from test_align_capture import epsom  # noqa: F401
 
 from enroll.cli import main
 from enroll.dataset import ObjectDir
+from enroll.symmetry import SymmetrySpec
 
 
 def _one_line_error(capsys: pytest.CaptureFixture[str], *argv: str) -> str:
@@ -147,3 +148,30 @@ def test_auto_on_read_only_root(capsys, epsom: ObjectDir, tmp_path: Path) -> Non
     assert "Read-only file system" in line and epsom.name in line
     # refused at the start (the folder's lock), not after minutes of registration at the save
     assert "alignment.json" not in line
+
+
+def test_save_on_a_full_disk_keeps_the_old_model(epsom: ObjectDir, tmp_path: Path) -> None:  # noqa: F811
+    """model.ply is written by open3d: on a full disk the old file stays, whole, and the error
+    names it; no temporary file is left."""
+    from enroll.align.save import save_alignment
+    from enroll.align.state import AlignmentState, read_alignment_file
+    from enroll.errors import StorageError
+
+    size_kb = sum(f.stat().st_size for f in epsom.path.rglob("*") if f.is_file()) // 1024
+    with small_disk(tmp_path, size_kb + 4096) as disk:
+        shutil.copytree(epsom.path, disk / epsom.name)
+        obj = ObjectDir(disk, epsom.name)
+        names = [s.path.name for s in obj.sequences()]
+        state = AlignmentState(names, names[0], obj.path)
+        state.autosave_enabled = False
+        save_alignment(obj, state)
+        model = obj.path / "model.ply"
+        old = model.read_bytes()
+        assert len(old) > 64 * 1024  # more than the room left below
+        state.set_symmetry(SymmetrySpec.parse("z:2"))
+        fill(obj.path, leave_bytes=32 * 1024)  # room for alignment.json, not for model.ply
+        with pytest.raises(StorageError, match="model.ply"):
+            save_alignment(obj, state)
+        assert model.read_bytes() == old
+        assert read_alignment_file(obj.path / "alignment.json").symmetry.describe() != "none"
+        assert not list(obj.path.glob(".enroll-tmp-*"))

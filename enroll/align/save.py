@@ -2,8 +2,8 @@
 the object folder's writer lock (`hold`).
 
 The app's Save button and `align --auto` both end here. model.ply is written by open3d, which
-reports a full disk poorly (a short file, or only False), so the file is read back and its point
-count checked before it replaces the old one (`fileio.atomic_path`).
+reports a full disk poorly (it returns True over a short file), so the file's size is checked
+against its header before it replaces the old one (`fileio.atomic_path`).
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from enroll.align.state import ALIGNMENT_FILE, AlignmentState
-from enroll.clouds import MODEL_FILE, Alignment, model_cloud, read_cloud, write_cloud
+from enroll.clouds import MODEL_FILE, Alignment, model_cloud, write_cloud
 from enroll.dataset import ObjectDir
 from enroll.errors import EnrollError, StorageError
 from enroll.fileio import atomic_path, remove_stale_temps, writer_lock
@@ -35,22 +35,61 @@ def hold(obj: ObjectDir, what: str) -> Iterator[None]:
         yield
 
 
+_PLY_SIZES = {
+    **dict.fromkeys(("char", "uchar", "int8", "uint8"), 1),
+    **dict.fromkeys(("short", "ushort", "int16", "uint16"), 2),
+    **dict.fromkeys(("int", "uint", "float", "int32", "uint32", "float32"), 4),
+    **dict.fromkeys(("double", "float64"), 8),
+}
+
+
+def ply_problem(path: Path, n: int) -> str | None:
+    """Why `path` is not a whole binary PLY of `n` vertices (None when it is): its header must
+    say n vertices, and the file must be exactly the header plus n rows. open3d reads a short
+    file back with its full count (the missing rows zero), so a read-back alone cannot tell."""
+    with open(path, "rb") as f:
+        head = f.read(4096)
+    end = head.find(b"end_header\n")
+    if not head.startswith(b"ply\n") or end < 0:
+        return "no PLY header"
+    lines = head[:end].decode("ascii", "replace").splitlines()
+    if "format binary_little_endian 1.0" not in lines:
+        return "not a binary PLY"
+    count, row, element = None, 0, None
+    for line in lines:
+        words = line.split()
+        if words[:1] == ["element"]:
+            element = words[1]
+            if element == "vertex":
+                count = int(words[2])
+            elif int(words[2]) > 0:
+                return f"an unexpected element {element}"
+        elif words[:1] == ["property"] and element == "vertex":
+            if words[1] not in _PLY_SIZES:
+                return f"an unexpected property {line!r}"
+            row += _PLY_SIZES[words[1]]
+    if count != n:
+        return f"{count} vertices, not {n}"
+    size, want = path.stat().st_size, end + len(b"end_header\n") + n * row
+    return None if size == want else f"{size} bytes, not {want}"
+
+
 def write_model(obj: ObjectDir, alignment: Alignment) -> Path:
     """<object>/model.ply from `alignment`, or the old file kept and StorageError."""
     cloud = model_cloud(obj, alignment)
     n = len(np.asarray(cloud.points))
     path = obj.path / MODEL_FILE
 
-    def reads_back(tmp: Path) -> None:
-        try:
-            m = len(np.asarray(read_cloud(tmp).points))
-        except StorageError as e:
-            raise StorageError(f"cannot write {path}: it does not read back ({e})") from e
-        if m != n:
-            raise StorageError(f"cannot write {path}: {m} of its {n} points read back")
+    def whole(tmp: Path) -> None:
+        problem = ply_problem(tmp, n)
+        if problem is not None:
+            raise StorageError(f"cannot write {path}: it came out short ({problem}); disk full?")
 
-    with atomic_path(path, check=reads_back) as tmp:
-        write_cloud(tmp, cloud)
+    with atomic_path(path, check=whole) as tmp:
+        try:
+            write_cloud(tmp, cloud)
+        except StorageError as e:  # it names the temporary file; the person knows model.ply
+            raise StorageError(f"cannot write {path}: open3d could not write it") from e
     return path
 
 
