@@ -422,15 +422,4 @@ class AlignApp:
         self._say(f"preview: the model under {len(self.preview)} symmetry elements (colours)")
 
 
-def serve(obj: ObjectDir, host: str = "127.0.0.1", port: int = 8080) -> None:
-    """Run the app until interrupted (KeyboardInterrupt propagates after stopping)."""
-    app = AlignApp(obj, host, port)
-    app.start()
-    try:
-        while True:
-            time.sleep(1.0)
-    finally:
-        app.stop()
-
-
-__all__ = ["AlignApp", "serve"]
+__all__ = ["AlignApp"]
