@@ -56,7 +56,7 @@ def test_unresolvable_host_is_not_port_in_use(capsys, tmp_path: Path) -> None:
         "--host",
         "no-such-host.invalid",
     )
-    assert "no-such-host.invalid" in line and "not an address" in line and "in use" not in line
+    assert "no-such-host.invalid" in line and "does not resolve" in line and "in use" not in line
 
 
 def test_empty_host_refused(capsys, tmp_path: Path) -> None:

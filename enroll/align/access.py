@@ -69,7 +69,10 @@ def check_address(host: str, port: int) -> Address:
         infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
     except (socket.gaierror, UnicodeError) as e:
         reason = getattr(e, "strerror", None) or str(e)
-        raise InvalidInputError(f"--host {host!r} is not an address of this machine ({reason})")
+        raise InvalidInputError(
+            f"--host {host!r} does not resolve ({reason}): give an address of this machine, "
+            "e.g. 127.0.0.1"
+        ) from e
     for family, type_, proto, _, sockaddr in infos:
         with socket.socket(family, type_, proto) as s:
             # as the server will: a port left in TIME_WAIT by a stopped server is free
