@@ -116,7 +116,7 @@ def test_paste_is_its_definition(seed: int, x: int, y: int, has_depth: bool) -> 
         region = want_d[s]
         if valid.any():
             shift = min(0.0, front - gap - float(dd[valid].max()))
-            region[valid] = (dd[valid] + np.float32(shift)).astype(np.uint16)
+            region[valid] = np.maximum(dd[valid] + np.float32(shift), 1).astype(np.uint16)
         region[mm & ~valid] = 0
     paste(rgb, depth, patch, x, y, front, gap)
     assert np.array_equal(rgb, want_rgb)

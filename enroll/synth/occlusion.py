@@ -154,8 +154,11 @@ def paste(
     """Paste `patch` into rgb (S, S, 3) uint8 and depth (S, S) (any unit) at (x, y), in place.
 
     A cut-out from elsewhere has no true depth here; it is moved to lie wholly in front of
-    `front` (the object's nearest depth) by at least `gap`, keeping its own relief. patch.depth
-    must be in the unit of `depth`.
+    `front` (the object's nearest depth) by at least `gap`, keeping its own relief: its
+    farthest pixel goes to front - gap, so wherever it covers the object it is nearer than the
+    object. A relief deeper than that is cut at one depth unit (a depth of 0 would read as
+    none, and a negative one would wrap round to far behind). patch.depth must be in the unit
+    of `depth`.
     """
     s = _slices(rgb.shape, x, y, *patch.mask.shape)
     if s is None:
@@ -169,6 +172,6 @@ def paste(
     if cv2.countNonZero(valid.view(np.uint8)):
         shift = min(0.0, front - gap - cv2.minMaxLoc(d, valid.view(np.uint8))[1])
         # one masked copy: the shifted depth where the patch has depth, 0 where it has none
-        np.copyto(region, (d + shift) * valid, where=m, casting="unsafe")
+        np.copyto(region, np.maximum(d + shift, 1.0) * valid, where=m, casting="unsafe")
     else:
         np.copyto(region, 0, where=m)

@@ -6,6 +6,12 @@ fraction.
 The scene's own labels stay where nothing is pasted over them (the paper: "we overlay the
 turntable images onto it, occluding the already existing objects, and concurrently generate
 pixel-wise ground truth annotation").
+
+Among the pasted objects the nearer surface wins, pixel by pixel (a depth test on their warped
+depth), in rgb, label, instance, depth and the visible fractions alike, so an object is shown
+covering another only where it lies in front of it. A depth test rather than pasting in order
+of distance: objects of different sizes at random places overlap in any order, and one placed
+across another's hollow (a mug's handle) is in front of it in some pixels and behind in others.
 """
 
 from __future__ import annotations
@@ -68,7 +74,8 @@ def compose_scene(
 
     bg_depth in the sources' depth unit (uint16) or None; bg_label (H, W) uint16 already in the
     shard's class ids; bg_instance (H, W) uint16 (its ids are offset by max_objects here).
-    Pasted objects get instance ids 1..k in pasting order (later ones on top).
+    Pasted objects get instance ids 1..k in pasting order; each covers the scene, and covers an
+    earlier pasted object where its depth (`_test_depth`) is smaller.
     """
     H, W = bg_rgb.shape[:2]
     P = config.max_objects
@@ -84,6 +91,8 @@ def compose_scene(
     full = np.zeros(P, np.int64)
     silhouettes = np.zeros((P, H, W), np.uint8)
     Kinv = np.linalg.inv(K)
+    # the pasted objects' depth test values; _FAR where none is (the scene is always covered)
+    zbuf = np.full((H, W), _FAR, np.uint16)
     m = config.margin_px
     for j, it in enumerate(items[:P]):
         t = it.T_cam_obj[:3, 3]
@@ -92,11 +101,12 @@ def compose_scene(
         R = move_to_ray(t, target, rng.uniform(-np.pi, np.pi))
         c, d, a = warp_rgbd(it.color, it.depth, it.mask, it.K, R, K, W, H)
         sil = a >= 128
-        rgb = blend_cutout(c, sil, rgb, config.blend, config.feather_px)
         s8 = sil.view(np.uint8)
-        cv2.copyTo(d, s8, depth)
-        label[sil] = it.class_id
-        instance[sil] = j + 1
+        win = _nearer(zbuf, d, sil)
+        rgb = blend_cutout(c, win, rgb, config.blend, config.feather_px)
+        cv2.copyTo(d, win.view(np.uint8), depth)
+        label[win] = it.class_id
+        instance[win] = j + 1
         cls[j] = it.class_id
         R_out[j] = R @ it.T_cam_obj[:3, :3]
         t_out[j] = R @ t
@@ -122,6 +132,52 @@ def compose_scene(
         "obj_visible": visible,
         "obj_mask": silhouettes,
     }
+
+
+_FAR = np.uint16(65535)
+
+
+def _test_depth(d: np.ndarray, sil: np.ndarray) -> np.ndarray:
+    """(h, w) uint16: the warped depth d (h, w) of one pasted object on its silhouette sil
+    (h, w) bool, its holes (0: the sensor saw nothing there) filled with the depth of the
+    nearest silhouette pixel that has one (OpenCV's distance transform with pixel labels), and
+    _FAR off the silhouette. An object with no depth at all is _FAR throughout: it covers the
+    scene, and lies behind every other pasted object."""
+    z = np.where(sil, d, 0).astype(np.uint16)
+    valid = z > 0
+    n = cv2.countNonZero(valid.view(np.uint8))
+    if n == 0:
+        return np.full(d.shape, _FAR, np.uint16)
+    holes = sil & ~valid
+    if cv2.countNonZero(holes.view(np.uint8)):
+        # the zero pixels of `src` are the ones with depth; each pixel gets the label (1..n,
+        # row-major) of the nearest of them
+        src = (~valid).view(np.uint8)
+        _, lab = cv2.distanceTransformWithLabels(
+            src, cv2.DIST_L2, 3, labelType=cv2.DIST_LABEL_PIXEL
+        )
+        values = z[valid]  # row-major, as the labels count
+        z[holes] = values[lab[holes] - 1]
+    z[~sil] = _FAR
+    return z
+
+
+def _nearer(zbuf: np.ndarray, d: np.ndarray, sil: np.ndarray) -> np.ndarray:
+    """(H, W) bool: the pixels of the silhouette sil (H, W) bool where the object (warped depth
+    d (H, W) uint16) lies in front of what was pasted before (zbuf (H, W) uint16, updated
+    there). Only the silhouette's bounding box is examined."""
+    win = np.zeros_like(sil)
+    x, y, w, h = cv2.boundingRect(sil.view(np.uint8))
+    if w == 0 or h == 0:
+        return win
+    box = (slice(y, y + h), slice(x, x + w))
+    z = _test_depth(d[box], sil[box])
+    zb = zbuf[box]
+    # ties (two objects with no depth) go to the later one, as pasting over would
+    front = sil[box] & (z <= zb)
+    win[box] = front
+    np.copyto(zb, z, where=front)
+    return win
 
 
 def origin_pixels(K: np.ndarray, t: np.ndarray) -> np.ndarray:
