@@ -57,7 +57,9 @@ def root(tmp_path_factory) -> Path:
     obj = ObjectDir(root, NAME)
     write_model_cloud(obj, Alignment(read_alignment_file(obj.path / ALIGNMENT_FILE).T_obj_plate))
     synthesize(
-        SynthConfig(objects=(NAME,), root=root, n=0, scenes=3, pose=PoseConfig(crop=160), workers=1)
+        SynthConfig(
+            objects=(NAME,), root=root, n=0, scenes=12, pose=PoseConfig(crop=160), workers=1
+        )
     )
     return root
 
@@ -71,6 +73,10 @@ def bop(root: Path, tmp_path_factory) -> Path:
 
 def test_layout_and_names(bop: Path):
     assert (bop / "camera.json").exists()
+    # how to point bop_toolkit's scripts at it: the dataset name, the split and split types
+    readme = (bop / "README.md").read_text()
+    for s in (f"--dataset {NAME}", "--dataset_split train", "real", "composite", "datasets_path"):
+        assert s in readme
     assert sorted(p.name for p in (bop / "models").iterdir()) == [
         "models_info.json",
         "obj_000001.ply",  # class_id 1
@@ -89,6 +95,7 @@ def test_layout_and_names(bop: Path):
             assert sorted(p.stem for p in (scene / sub).glob("*.png")) == want
         assert set(_load_json(scene / "scene_camera.json")) == set(gt)
         assert set(_load_json(scene / "scene_gt_info.json")) == set(gt)
+        assert (scene / "scene_gt_coco.json").exists()
 
 
 def test_camera_and_models_info(root: Path, bop: Path):
@@ -161,7 +168,7 @@ def test_composite_scenes_hold_every_pasted_instance(root: Path, bop: Path):
     infos = _load_json(scene / "scene_gt_info.json")
     pts = _read_ply_mm(bop / "models" / "obj_000001.ply")
     shard = SegScenes(root / "shards" / f"{NAME}_scenes", "train")
-    occluded = 0
+    occluded = truncated = 0
     for im in range(min(len(shard), len(gt))):
         s = shard[im]
         n = int(s["obj_count"])
@@ -185,21 +192,192 @@ def test_composite_scenes_hold_every_pasted_instance(root: Path, bop: Path):
             ok = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
             assert full[uv[ok, 1], uv[ok, 0]].mean() > 0.9
             inf = infos[im][j]
-            assert inf["px_count_all"] == int(full.sum())
+            # the whole silhouette, outside the image too (calc_gt_info's 3x canvas)
+            assert inf["px_count_all"] == int(s["obj_px_all"][j]) >= int(full.sum())
+            truncated += int(s["obj_px_all"][j] > full.sum())
             assert inf["px_count_visib"] == int(visib.sum())
-            assert inf["visib_fract"] == pytest.approx(s["obj_visible"][j], abs=1e-6)
-            assert inf["bbox_obj"] == bbox_xywh(full)
+            assert inf["visib_fract"] == pytest.approx(visib.sum() / s["obj_px_all"][j], abs=1e-9)
+            box = [int(v) for v in s["obj_bbox"][j]] if visib.any() else [-1, -1, -1, -1]
+            assert inf["bbox_obj"] == box
             assert inf["bbox_visib"] == bbox_xywh(visib)
             assert inf["px_count_valid"] == int((full & (s["depth"] > 0)).sum())
     assert occluded >= 1  # some instance is partly covered, so mask and mask_visib differ
+    assert truncated >= 1  # and some is cut by the image's edge
 
 
 def test_bbox_convention_and_refusals(root: Path, bop: Path):
     m = np.zeros((10, 12), bool)
     m[2:5, 3:9] = True
-    assert bbox_xywh(m) == [3, 2, 6, 3]  # x, y, width, height
+    assert bbox_xywh(m) == [3, 2, 5, 2]  # x, y, max - min (bop_toolkit's misc.calc_2d_bbox)
     assert bbox_xywh(np.zeros((4, 4), bool)) == [-1, -1, -1, -1]
     with pytest.raises(InvalidInputError, match="--overwrite"):
         export_bop(root, NAME, bop)
     for p in (bop / REAL_SPLIT).iterdir():
         assert ID6.match(p.name)
+
+
+# ---------------------------------------------------------------- COCO
+
+
+def test_coco_rle_and_box_are_the_toolkits():
+    from enroll.export.bop import coco_bbox, coco_rle
+
+    # column-major pixels 0 1 | 1 1 | 1 0: runs of 1 zero, 4 ones, 1 zero
+    m = np.array([[0, 1, 1], [1, 1, 0]], bool)
+    assert coco_rle(m) == {"counts": [1, 4, 1], "size": [2, 3]}
+    # a mask starting with a set pixel starts with an empty run of zeros
+    assert coco_rle(np.array([[1, 0], [1, 0]], bool)) == {"counts": [0, 2, 2], "size": [2, 2]}
+    assert coco_rle(np.zeros((2, 2), bool)) == {"counts": [4], "size": [2, 2]}
+    assert coco_bbox(m) == [0, 0, 3, 2]  # COCO boxes: max - min + 1
+
+
+def test_scene_gt_coco_loads_in_pycocotools_and_decodes_to_mask_visib(bop: Path):
+    coco_mod = pytest.importorskip("pycocotools.coco")
+    from enroll.export.bop import coco_bbox
+
+    scenes = [bop / REAL_SPLIT / "000000", bop / COMPOSITE_SPLIT / "000000"]
+    ignored = 0
+    for scene in scenes:
+        gt = _load_json(scene / "scene_gt.json")
+        infos = _load_json(scene / "scene_gt_info.json")
+        coco = coco_mod.COCO(str(scene / "scene_gt_coco.json"))
+        assert sorted(coco.getImgIds()) == sorted(gt)
+        assert coco.loadCats(coco.getCatIds()) == [{"id": 1, "name": "1", "supercategory": NAME}]
+        n = 0
+        for im in sorted(gt):
+            img = coco.loadImgs(im)[0]
+            assert (scene / img["file_name"]).exists()
+            anns = coco.loadAnns(coco.getAnnIds(imgIds=im))
+            visibs = [
+                read_png(scene / "mask_visib" / f"{im:06d}_{k:06d}.png") > 0
+                for k in range(len(gt[im]))
+            ]
+            kept = [k for k, v in enumerate(visibs) if v.any()]
+            assert len(anns) == len(kept)  # an instance with nothing visible has none
+            for a, k in zip(anns, kept):
+                assert np.array_equal(coco.annToMask(a).astype(bool), visibs[k])
+                full = read_png(scene / "mask" / f"{im:06d}_{k:06d}.png") > 0
+                assert a["bbox"] == coco_bbox(full)  # amodal: the full mask's box
+                assert a["category_id"] == gt[im][k]["obj_id"] == 1
+                assert a["area"] == int(visibs[k].sum())
+                assert a["ignore"] == (infos[im][k]["visib_fract"] < 0.1)
+                ignored += int(a["ignore"])
+            n += len(anns)
+        assert [a["id"] for a in coco.dataset["annotations"]] == list(range(1, n + 1))
+
+
+# ---------------------------------------------------------------- the toolkit's method
+
+DELTA_MM = 15.0
+
+
+def _toolkit_gt_info(mesh_mm, R, t_mm, K, depth_mm):
+    """calc_gt_info for one instance, written out from bop_toolkit's script: the model's depth on
+    a canvas 3x the image (the image in its middle), distance images as
+    misc.depth_im_to_dist_im_fast, visibility.estimate_visib_mask_gt(delta, "bop19")."""
+    from enroll.metrics import render_depth
+
+    h, w = depth_mm.shape
+    K3 = np.array(K, np.float64, copy=True)
+    K3[0, 2] += w
+    K3[1, 2] += h
+    big = render_depth(mesh_mm, R, t_mm, K3, 3 * w, 3 * h)
+    d_gt = big[h : 2 * h, w : 2 * w]
+    xs = (np.arange(w) - K[0, 2]) / K[0, 0]
+    ys = (np.arange(h) - K[1, 2]) / K[1, 1]
+    ray = np.sqrt(xs[None, :] ** 2 + ys[:, None] ** 2 + 1)
+    dist_gt, dist_im = d_gt * ray, depth_mm * ray
+    diff = dist_gt.astype(np.float32) - dist_im.astype(np.float32)
+    visib = ((diff <= DELTA_MM) | (dist_im == 0)) & (dist_gt > 0)
+    yy, xx = np.nonzero(big > 0)
+    n_all, n_vis = int((big > 0).sum()), int(visib.sum())
+    box = [-1] * 4
+    if n_vis:
+        x0, y0 = xx.min() - w, yy.min() - h
+        box = [x0, y0, xx.max() - w - x0, yy.max() - h - y0]
+    return {"px_count_all": n_all, "visib_fract": n_vis / n_all if n_all else 0.0,
+            "bbox_obj": box}, visib  # fmt: skip
+
+
+def toolkit_check(bop: Path, split: str, mesh_m) -> dict:
+    """Every instance of a split's scenes against calc_gt_info on the true mesh: the worst
+    visib_fract difference, box corner difference (px), px_count_all ratio, and the least
+    IoU of mask_visib with the depth-based visible mask, with their instance counts."""
+    mesh = mesh_m.copy()
+    mesh.vertices = mesh.vertices * 1000.0  # BOP: millimetres
+    out = {"n": 0, "visib": 0.0, "box": 0, "all": 0.0, "iou": 1.0}
+    for scene in sorted((bop / split).iterdir()):
+        gt = _load_json(scene / "scene_gt.json")
+        cams = _load_json(scene / "scene_camera.json")
+        infos = _load_json(scene / "scene_gt_info.json")
+        for im in sorted(gt):
+            K = np.reshape(cams[im]["cam_K"], (3, 3))
+            depth = read_png(scene / "depth" / f"{im:06d}.png") * cams[im]["depth_scale"]
+            for k, g in enumerate(gt[im]):
+                R = np.reshape(g["cam_R_m2c"], (3, 3))
+                ref, visib = _toolkit_gt_info(mesh, R, np.array(g["cam_t_m2c"]), K, depth)
+                inf = infos[im][k]
+                mine = read_png(scene / "mask_visib" / f"{im:06d}_{k:06d}.png") > 0
+                out["n"] += 1
+                out["visib"] = max(out["visib"], abs(inf["visib_fract"] - ref["visib_fract"]))
+                a, b = np.array(inf["bbox_obj"]), np.array(ref["bbox_obj"])
+                corners = np.abs(np.r_[a[:2] - b[:2], a[:2] + a[2:] - b[:2] - b[2:]])
+                out["box"] = max(out["box"], int(corners.max()))  # x0, y0, x1, y1
+                out["all"] = max(out["all"], abs(inf["px_count_all"] / ref["px_count_all"] - 1))
+                union = (mine | visib).sum()
+                out["iou"] = min(out["iou"], (mine & visib).sum() / union if union else 1.0)
+    return out
+
+
+def test_the_composite_scenes_agree_with_the_toolkits_calc_gt_info(bop: Path):
+    from enroll.devices.mock.objects import demo_mesh
+
+    got = toolkit_check(bop, COMPOSITE_SPLIT, demo_mesh(NAME))
+    print(f"\n{NAME} {COMPOSITE_SPLIT}: {got}")
+    assert got["n"] >= 10
+    assert got["visib"] <= 0.05
+    assert got["box"] <= 2
+    assert got["all"] <= 0.05
+    assert got["iou"] >= 0.85
+
+
+def test_composite_depth_scale_is_the_shards_own(root: Path, tmp_path: Path):
+    """Scene shards in another depth unit (0.25 mm: the depth halved, the attribute doubled):
+    the export's depth × depth_scale is still millimetres, the true mesh's depth at the pose."""
+    import shutil
+
+    import h5py
+
+    from enroll.devices.mock.objects import demo_mesh
+    from enroll.metrics import render_depth
+    from enroll.shards import SegScenes
+
+    src = root / "shards" / f"{NAME}_scenes"
+    folder = tmp_path / "scenes"
+    shutil.copytree(src, folder)
+    SegScenes(folder, "train").close()  # registers the shards' compression filter
+    for f in folder.glob("*.h5"):
+        with h5py.File(f, "r+") as h:
+            g = h["seg"]
+            g["depth"][...] = (g["depth"][...].astype(np.float64) / 2 + 0.5).astype(np.uint16)
+            g.attrs["depth_scale"] = g.attrs["depth_scale"] * 2
+    out = tmp_path / "ds"
+    export_bop(root, NAME, out, scenes=folder)
+    scene = out / COMPOSITE_SPLIT / "000000"
+    gt, cams = _load_json(scene / "scene_gt.json"), _load_json(scene / "scene_camera.json")
+    mesh = demo_mesh(NAME)
+    mesh.vertices = mesh.vertices * 1000.0
+    errs = []
+    for im in sorted(gt)[:6]:
+        assert cams[im]["depth_scale"] == pytest.approx(0.25)
+        K = np.reshape(cams[im]["cam_K"], (3, 3))
+        depth = read_png(scene / "depth" / f"{im:06d}.png") * cams[im]["depth_scale"]
+        for k, g in enumerate(gt[im]):
+            R, t = np.reshape(g["cam_R_m2c"], (3, 3)), np.array(g["cam_t_m2c"])
+            z = render_depth(
+                mesh, R, t, K + [[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]], *depth.shape[::-1]
+            )
+            visib = read_png(scene / "mask_visib" / f"{im:06d}_{k:06d}.png") > 0
+            px = visib & (depth > 0) & (z > 0)
+            errs.append(np.median(np.abs(depth[px] - z[px])))
+    assert len(errs) >= 3 and max(errs) < 3.0  # mm (0.25 mm steps, sensor noise)

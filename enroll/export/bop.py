@@ -12,13 +12,18 @@ docs/bop_datasets_format.md, the JSON edition), so BOP-reading trainers take it 
         scene_gt_info.json           {"IMID": [{"bbox_obj", "bbox_visib" [x, y, w, h],
                                        "px_count_all", "px_count_valid", "px_count_visib",
                                        "visib_fract"}]}
+        scene_gt_coco.json           COCO annotations of the scene, as calc_gt_coco writes them
         rgb/IMID.png  depth/IMID.png  mask/IMID_GTID.png  mask_visib/IMID_GTID.png
+      README.md                      this layout, and how to run bop_toolkit's scripts on it
 
 Image and ground-truth ids are 6-digit; GTID is the instance's index in scene_gt.json's list.
 The model frame is the alignment's object frame (the poses are in it), not BOP's bounding-box
-centre. In the composite scenes `mask/` is each pasted object's full silhouette as the shard keeps
-it (`obj_mask`: the cut-out as pasted, before later objects cover it), so bbox_obj, px_count_all
-and px_count_valid come from it as bop_toolkit computes them from a rendered model.
+centre. In the composite scenes `mask/` is each pasted object's full silhouette in the image as
+the shard keeps it (`obj_mask`: the cut-out as pasted, before nearer objects cover it), and
+scene_gt_info follows bop_toolkit's calc_gt_info: px_count_all and bbox_obj from the whole
+silhouette, the part a truncated object has outside the image included and its box not clipped
+(the compositor's `obj_px_all`, `obj_bbox`: the toolkit renders the model on a canvas three
+times the image), boxes as its `misc.calc_2d_bbox` (w = max - min), visib_fract = visible / all.
 """
 
 from __future__ import annotations
@@ -62,13 +67,14 @@ def _png(path: Path, img: np.ndarray) -> None:
 
 
 def bbox_xywh(mask: np.ndarray) -> list[int]:
-    """[x, y, w, h] of the mask's set pixels (bop_toolkit's calc_binary_mask_bbox);
-    [-1, -1, -1, -1] for an empty mask (as bop_toolkit writes it)."""
+    """[x, y, w, h] of the mask's set pixels as scene_gt_info has them (bop_toolkit's
+    `misc.calc_2d_bbox`: w = max x - min x, h = max y - min y, so a one-pixel mask is 0 wide);
+    [-1, -1, -1, -1] for an empty mask (as calc_gt_info writes it)."""
     ys, xs = np.nonzero(mask)
     if not len(xs):
         return [-1, -1, -1, -1]
     x0, y0 = int(xs.min()), int(ys.min())
-    return [x0, y0, int(xs.max()) - x0 + 1, int(ys.max()) - y0 + 1]
+    return [x0, y0, int(xs.max()) - x0, int(ys.max()) - y0]
 
 
 def write_ply_mm(path: Path, points_m: np.ndarray, normals: np.ndarray, colors: np.ndarray) -> None:
@@ -233,6 +239,10 @@ def export_bop(
         )
     elif scenes is not None:
         raise StorageError(f"{folder} holds no finished scene shards (no manifest.json)")
+    for split in (REAL_SPLIT, COMPOSITE_SPLIT):
+        for scene_dir in sorted(p for p in (out / split).glob("[0-9]" * 6) if p.is_dir()):
+            write_scene_coco(scene_dir, [obj_id], name)
+    _write_readme(out, name, obj_id)
     log.info("BOP export of %s in %s", name, out)
     return BopResult(out, obj_id, n_scenes, n_images, n_inst)
 
@@ -244,12 +254,10 @@ def _export_scenes(folder: Path, split_dir: Path, obj_id: int, counts):
     n_scenes, n_images, n_inst = counts
     d = split_dir / f"{0:06d}"
     cams, gts, infos = {}, {}, {}
-    scale_m = None
     im = 0
     for split in ("train", "val"):
         ds = SegScenes(folder, split)
-        if len(ds) and scale_m is None:
-            scale_m = float(ds.attrs(0).get("depth_scale", 0.000125))
+        scale_m = _seg_depth_scale(ds, folder) if len(ds) else None
         for i in range(len(ds)):
             s = ds[i]
             K = np.asarray(s["K"], np.float64)
@@ -268,7 +276,7 @@ def _export_scenes(folder: Path, split_dir: Path, obj_id: int, counts):
                 _png(d / "mask" / f"{im:06d}_{gt_id:06d}.png", full.astype(np.uint8) * 255)
                 _png(d / "mask_visib" / f"{im:06d}_{gt_id:06d}.png", visib.astype(np.uint8) * 255)
                 g_list.append(_gt(T, obj_id))
-                i_list.append(_info(full, visib, s["depth"]))
+                i_list.append(_composite_info(s, j, full, visib))
                 n_inst += 1
             gts[str(im)], infos[str(im)] = g_list, i_list
             im += 1
@@ -280,3 +288,181 @@ def _export_scenes(folder: Path, split_dir: Path, obj_id: int, counts):
         _write_json(d / "scene_gt_info.json", infos)
         n_scenes += 1
     return n_scenes, n_images, n_inst
+
+
+def _seg_depth_scale(ds, folder: Path) -> float:
+    """Metres per depth unit of a segmentation shard folder's scenes (their `depth_scale`
+    attribute: the capture's unit, which the compositor keeps)."""
+    v = ds.attrs(0).get("depth_scale")
+    if v is None or not float(v) > 0:
+        raise StorageError(
+            f"{folder}: the scene shards carry no depth_scale; synthesize them again"
+        )
+    return float(v)
+
+
+def _composite_info(s, j: int, full: np.ndarray, visib: np.ndarray) -> dict:
+    """scene_gt_info of pasted object j of the scene row s, as calc_gt_info computes it: the
+    whole silhouette's pixel count and unclipped box from the compositor (`obj_px_all`,
+    `obj_bbox`; a shard written before them has only the silhouette in the image, `full`),
+    px_count_valid on the silhouette in the image, visib_fract = visible / all, both boxes
+    [-1] * 4 when nothing is visible (the toolkit's rule)."""
+    info = _info(full, visib, s["depth"])
+    if "obj_px_all" in s:
+        info["px_count_all"] = int(s["obj_px_all"][j])
+        info["bbox_obj"] = [int(v) for v in s["obj_bbox"][j]]
+    n_all, n_vis = info["px_count_all"], info["px_count_visib"]
+    info["visib_fract"] = float(n_vis / n_all) if n_all else 0.0
+    if n_vis == 0:
+        info["bbox_obj"] = [-1, -1, -1, -1]
+    return info
+
+
+# ---------------------------------------------------------------- COCO
+
+
+def coco_rle(mask: np.ndarray) -> dict:
+    """Uncompressed COCO run-length encoding of the (H, W) bool mask, as bop_toolkit's
+    `pycoco_utils.binary_mask_to_rle` makes it: {"counts": run lengths of the column-major
+    pixels, starting with a (possibly empty) run of zeros, "size": [H, W]}."""
+    m = np.asarray(mask, bool).ravel(order="F")
+    if not m.size:
+        return {"counts": [], "size": list(mask.shape)}
+    edges = np.flatnonzero(m[1:] != m[:-1]) + 1
+    runs = np.diff(np.concatenate(([0], edges, [m.size])))
+    counts = ([0] if m[0] else []) + [int(v) for v in runs]
+    return {"counts": counts, "size": [int(mask.shape[0]), int(mask.shape[1])]}
+
+
+def coco_bbox(mask: np.ndarray) -> list[int]:
+    """[x, y, w, h] of a non-empty mask as COCO has it (`pycoco_utils.bbox_from_binary_mask`:
+    w = max - min + 1, unlike scene_gt_info's boxes)."""
+    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+    return [int(cols[0]), int(rows[0]), int(cols[-1] - cols[0] + 1), int(rows[-1] - rows[0] + 1)]
+
+
+def write_scene_coco(scene_dir: Path, obj_ids: list[int], dataset: str) -> None:
+    """scene_gt_coco.json of one written BOP scene, from its own files as bop_toolkit's
+    scripts/calc_gt_coco.py makes it with --use_all_gt and the default amodal boxes: an image
+    entry per image (id = image id, file_name relative to the scene folder), an annotation per
+    instance whose mask_visib is not empty (ids from 1 in order; category_id = obj_id; RLE of
+    mask_visib, its area; bbox of the full mask/; ignore when visib_fract < 0.1)."""
+    import datetime
+
+    from enroll.dataset import read_png
+    from enroll.fileio import write_text_atomic
+
+    split = scene_dir.parent.name
+    gts = json.loads((scene_dir / "scene_gt.json").read_text())
+    infos = json.loads((scene_dir / "scene_gt_info.json").read_text())
+    now = datetime.datetime.now(datetime.timezone.utc).isoformat(" ")
+    images, anns = [], []
+    ann_id = 1
+    for key in sorted(gts, key=int):
+        im = int(key)
+        rgb = scene_dir / "rgb" / f"{im:06d}.png"
+        size = None
+        for k, inst in enumerate(gts[key]):
+            visib = read_png(scene_dir / "mask_visib" / f"{im:06d}_{k:06d}.png") > 0
+            size = visib.shape
+            if not visib.any():
+                continue
+            full = read_png(scene_dir / "mask" / f"{im:06d}_{k:06d}.png") > 0
+            if not full.any():
+                continue
+            anns.append(
+                {
+                    "id": ann_id,
+                    "image_id": im,
+                    "category_id": int(inst["obj_id"]),
+                    "iscrowd": 0,
+                    "area": int(visib.sum()),
+                    "bbox": coco_bbox(full),
+                    "segmentation": coco_rle(visib),
+                    "width": int(visib.shape[1]),
+                    "height": int(visib.shape[0]),
+                    "ignore": bool(infos[key][k]["visib_fract"] < 0.1),
+                }
+            )
+            ann_id += 1
+        if size is None:
+            size = read_png(rgb).shape[:2]
+        images.append(
+            {
+                "id": im,
+                "file_name": f"rgb/{im:06d}.png",
+                "width": int(size[1]),
+                "height": int(size[0]),
+                "date_captured": now,
+                "license": 1,
+                "coco_url": "",
+                "flickr_url": "",
+            }
+        )
+    coco = {
+        "info": {
+            "description": f"{dataset}_{split}",
+            "url": "https://github.com/thodan/bop_toolkit",
+            "version": "0.1.0",
+            "year": datetime.date.today().year,
+            "contributor": "",
+            "date_created": now,
+        },
+        "licenses": [],
+        "categories": [{"id": i, "name": str(i), "supercategory": dataset} for i in obj_ids],
+        "images": images,
+        "annotations": anns,
+    }
+    write_text_atomic(scene_dir / "scene_gt_coco.json", json.dumps(coco))
+
+
+# ---------------------------------------------------------------- the export's README
+
+
+def _write_readme(out: Path, name: str, obj_id: int) -> None:
+    """README.md of the export: what is in it and how bop_toolkit's scripts read it."""
+    from enroll.fileio import write_text_atomic
+
+    splits = [s for s in (REAL_SPLIT, COMPOSITE_SPLIT) if (out / s).is_dir()]
+    write_text_atomic(out / "README.md", README.format(name=name, obj_id=obj_id,
+                                                       splits=", ".join(f"`{s}`" for s in splits)))  # fmt: skip
+
+
+README = """# {name}: a BOP-format dataset written by `enroll export bop`
+
+One object, obj_id {obj_id}, in the BOP format (bop_toolkit's docs/bop_datasets_format.md):
+`camera.json`, `models/` (obj_{obj_id:06d}.ply in millimetres, models_info.json with its
+symmetries), and the splits {splits}, one folder per scene with scene_camera.json,
+scene_gt.json, scene_gt_info.json, scene_gt_coco.json, rgb/, depth/, mask/, mask_visib/.
+
+- `train_real`: one scene per captured sequence, the object alone on the turntable.
+- `train_composite`: the composite scenes (the object's views pasted onto cluttered scenes,
+  with exact poses), all in scene 000000. Other enrolled objects in them are not annotated.
+
+Depth images times `depth_scale` (scene_camera.json) are millimetres. scene_gt_info follows
+calc_gt_info (px_count_all and bbox_obj over the whole silhouette, outside the image too;
+boxes w = max - min); scene_gt_coco.json follows calc_gt_coco with `--use_all_gt` (every
+image: there is no test_targets file) and amodal boxes (`ignore` when visib_fract < 0.1).
+
+## Running bop_toolkit's scripts on it
+
+`bop_toolkit_lib/dataset_params.py` knows only the named BOP datasets, so teach it this one:
+
+1. Put this folder at `<datasets_path>/{name}` (the folder's name is the dataset's name) and set
+   `datasets_path` in `bop_toolkit_lib/config.py` (or the scripts' `--datasets_path`) to
+   `<datasets_path>`.
+2. In `get_model_params`, add `"{name}": [{obj_id}]` to `obj_ids`, and to
+   `symmetric_obj_ids` `"{name}": [{obj_id}]` if models_info.json lists symmetries, else
+   `"{name}": []`.
+3. In `get_split_params`, add a branch `elif dataset_name == "{name}":` that sets
+   `p["scene_ids"]` to the scene folders' numbers and `p["im_size"]` to (width, height) of
+   camera.json (newer versions: also the modality and sensor entries their other branches
+   set, e.g. `p["eval_modality"] = None`, `p["eval_sensor"] = None` where they exist).
+4. Call the scripts with `--dataset {name} --dataset_split train` and
+   `--dataset_split_type real` (the `train_real` split) or `composite` (`train_composite`):
+   the toolkit's split folder is `<split>_<split_type>`. calc_gt_coco also wants
+   `--use_all_gt`.
+
+calc_gt_info and the VSD error render the model's triangles: `models/obj_{obj_id:06d}.ply` must
+be the object's mesh (`enroll mesh`), not a bare point cloud.
+"""

@@ -23,7 +23,7 @@ import numpy as np
 
 from enroll.errors import InvalidInputError
 from enroll.synth.blend import blend_cutout
-from enroll.synth.inplane import project, warp_rgbd
+from enroll.synth.inplane import crop_intrinsics, homography, project, warp_rgbd, warped_box
 from enroll.synth.placement import move_to_ray
 
 
@@ -31,17 +31,28 @@ from enroll.synth.placement import move_to_ray
 class SceneConfig:
     """objects: (min, max) pasted per scene; max_objects: the per-scene object arrays' length
     (at least objects[1]); margin_px: the origin lands at least this far inside the image;
-    blend / feather_px: as for pose samples."""
+    blend / feather_px: as for pose samples.
+
+    contact / place_tries: solid objects do not pass through one another, so a placement
+    where more than 0.5 % of the object's silhouette lies over an earlier pasted object with
+    the two surfaces nearer each other than `contact` times their distance (3 %: 16 mm at
+    0.55 m) is drawn again, up to place_tries placements in all (the one touching least is
+    kept). Depth-based visibility (bop_toolkit's, with its 15 mm tolerance) cannot tell such
+    surfaces apart, and would call both visible."""
 
     objects: tuple[int, int] = (1, 4)
     margin_px: int = 40
     blend: str = "feather"
     feather_px: float = 1.0
+    contact: float = 0.03
+    place_tries: int = 6
 
     def __post_init__(self) -> None:
         lo, hi = self.objects
         if not 1 <= lo <= hi <= 16:
             raise InvalidInputError("objects per scene must satisfy 1 <= min <= max <= 16")
+        if not 0.0 <= self.contact < 1.0 or self.place_tries < 1:
+            raise InvalidInputError("scene contact must be in [0, 1) and place_tries >= 1")
 
     @property
     def max_objects(self) -> int:
@@ -89,6 +100,8 @@ def compose_scene(
     R_out = np.zeros((P, 3, 3), np.float32)
     t_out = np.zeros((P, 3), np.float32)
     full = np.zeros(P, np.int64)
+    px_all = np.zeros(P, np.int32)
+    bbox_all = np.full((P, 4), -1, np.int32)
     silhouettes = np.zeros((P, H, W), np.uint8)
     Kinv = np.linalg.inv(K)
     # the pasted objects' depth test values; _FAR where none is (the scene is always covered)
@@ -96,13 +109,22 @@ def compose_scene(
     m = config.margin_px
     for j, it in enumerate(items[:P]):
         t = it.T_cam_obj[:3, 3]
-        uv = rng.uniform([m, m], [max(m + 1, W - m), max(m + 1, H - m)])
-        target = Kinv @ np.array([uv[0], uv[1], 1.0])
-        R = move_to_ray(t, target, rng.uniform(-np.pi, np.pi))
-        c, d, a = warp_rgbd(it.color, it.depth, it.mask, it.K, R, K, W, H)
-        sil = a >= 128
+        best = None
+        for _ in range(config.place_tries):
+            uv = rng.uniform([m, m], [max(m + 1, W - m), max(m + 1, H - m)])
+            target = Kinv @ np.array([uv[0], uv[1], 1.0])
+            R_try = move_to_ray(t, target, rng.uniform(-np.pi, np.pi))
+            warped = warp_rgbd(it.color, it.depth, it.mask, it.K, R_try, K, W, H)
+            sil_try = warped[2] >= 128
+            box, z = _test_depth_box(warped[1], sil_try)
+            touching = _touching(zbuf, box, z, config.contact)
+            if best is None or touching < best[0]:
+                best = (touching, R_try, warped, sil_try, box, z)
+            if touching <= 0.005 * np.count_nonzero(sil_try):
+                break
+        _, R, (c, d, a), sil, box, z = best
         s8 = sil.view(np.uint8)
-        win = _nearer(zbuf, d, sil)
+        win = _nearer(zbuf, box, z, sil)
         rgb = blend_cutout(c, win, rgb, config.blend, config.feather_px)
         cv2.copyTo(d, win.view(np.uint8), depth)
         label[win] = it.class_id
@@ -112,6 +134,7 @@ def compose_scene(
         t_out[j] = R @ t
         full[j] = int(np.count_nonzero(sil))
         silhouettes[j] = s8
+        px_all[j], bbox_all[j] = whole_silhouette(it.mask, it.K, R, K, sil)
     n = min(len(items), P)
     visible = np.zeros(P, np.float32)
     counts = np.bincount(instance.ravel(), minlength=P + 1)
@@ -131,7 +154,58 @@ def compose_scene(
         "obj_t": t_out,
         "obj_visible": visible,
         "obj_mask": silhouettes,
+        "obj_px_all": px_all,
+        "obj_bbox": bbox_all,
     }
+
+
+def whole_silhouette(
+    mask: np.ndarray, K_src: np.ndarray, R: np.ndarray, K: np.ndarray, sil: np.ndarray
+) -> tuple[int, list[int]]:
+    """The pasted view's whole silhouette, as bop_toolkit's calc_gt_info renders it on a
+    canvas three times the image (the image in its middle): (pixel count, [x, y, w, h] box in
+    image pixels, w = max - min as its `misc.calc_2d_bbox`; [-1] * 4 when empty), counting the
+    part of a truncated object outside the image and not clipping its box.
+
+    mask (h, w) the source view's mask (K_src), R the camera rotation it is pasted with, K and
+    sil (H, W) bool the scene's intrinsics and the silhouette in the image (the image part is
+    taken from sil, so the two agree there). Only the canvas window the source mask's box can
+    reach is warped, and only when that window leaves the image.
+    """
+    H, W = sil.shape
+    x, y, w, h = cv2.boundingRect(mask.astype(np.uint8))
+    K3 = crop_intrinsics(K, -W, -H)  # the canvas: the image at (W, H)
+    H3 = homography(K_src, R, K3)
+    wx0, wy0, wx1, wy1 = warped_box((x, y, x + w, y + h), H3, 3 * W, 3 * H, 1)
+    ys, xs = [], []
+    n = int(np.count_nonzero(sil))
+    if n:
+        cols = np.flatnonzero(sil.any(0))
+        rows = np.flatnonzero(sil.any(1))
+        xs += [int(cols[0]), int(cols[-1])]
+        ys += [int(rows[0]), int(rows[-1])]
+    if wx0 < W or wy0 < H or wx1 > 2 * W or wy1 > 2 * H:
+        m8 = mask.astype(np.uint8) * 255 if mask.dtype == bool else mask
+        Hw = homography(K_src, R, crop_intrinsics(K3, wx0, wy0))
+        size = (wx1 - wx0, wy1 - wy0)
+        a = cv2.warpPerspective(
+            m8, np.linalg.inv(Hw), size, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+        )
+        out = a >= 128
+        # the image's part is sil's
+        ia, ib = max(W - wx0, 0), min(2 * W - wx0, size[0])
+        ja, jb = max(H - wy0, 0), min(2 * H - wy0, size[1])
+        if ia < ib and ja < jb:
+            out[ja:jb, ia:ib] = False
+        n += int(np.count_nonzero(out))
+        if out.any():
+            cols = np.flatnonzero(out.any(0)) + wx0 - W
+            rows = np.flatnonzero(out.any(1)) + wy0 - H
+            xs += [int(cols[0]), int(cols[-1])]
+            ys += [int(rows[0]), int(rows[-1])]
+    if not n:
+        return 0, [-1, -1, -1, -1]
+    return n, [min(xs), min(ys), max(xs) - min(xs), max(ys) - min(ys)]
 
 
 _FAR = np.uint16(65535)
@@ -162,16 +236,36 @@ def _test_depth(d: np.ndarray, sil: np.ndarray) -> np.ndarray:
     return z
 
 
-def _nearer(zbuf: np.ndarray, d: np.ndarray, sil: np.ndarray) -> np.ndarray:
-    """(H, W) bool: the pixels of the silhouette sil (H, W) bool where the object (warped depth
-    d (H, W) uint16) lies in front of what was pasted before (zbuf (H, W) uint16, updated
-    there). Only the silhouette's bounding box is examined."""
-    win = np.zeros_like(sil)
+def _test_depth_box(d: np.ndarray, sil: np.ndarray):
+    """(box, z): the bounding box (two slices, or None when sil (H, W) is empty) of the
+    silhouette and the object's `_test_depth` there from its warped depth d (H, W)."""
     x, y, w, h = cv2.boundingRect(sil.view(np.uint8))
     if w == 0 or h == 0:
-        return win
+        return None, None
     box = (slice(y, y + h), slice(x, x + w))
-    z = _test_depth(d[box], sil[box])
+    return box, _test_depth(d[box], sil[box])
+
+
+def _touching(zbuf: np.ndarray, box, z: np.ndarray | None, contact: float) -> int:
+    """Pixels where the object (test depth z over box) and an earlier pasted one (zbuf) are
+    both present with depths within `contact` times the nearer one's."""
+    if box is None:
+        return 0
+    zb = zbuf[box]
+    both = (z != _FAR) & (zb != _FAR)
+    if not cv2.countNonZero(both.view(np.uint8)):
+        return 0
+    a, b = z[both].astype(np.float32), zb[both].astype(np.float32)
+    return int(np.count_nonzero(np.abs(a - b) < np.float32(contact) * np.minimum(a, b)))
+
+
+def _nearer(zbuf: np.ndarray, box, z: np.ndarray | None, sil: np.ndarray) -> np.ndarray:
+    """(H, W) bool: the pixels of the silhouette sil (H, W) bool where the object (test depth
+    z over box, `_test_depth_box`) lies in front of what was pasted before (zbuf (H, W)
+    uint16, updated there)."""
+    win = np.zeros_like(sil)
+    if box is None:
+        return win
     zb = zbuf[box]
     # ties (two objects with no depth) go to the later one, as pasting over would
     front = sil[box] & (z <= zb)

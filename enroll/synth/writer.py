@@ -69,6 +69,8 @@ def seg_fields(H: int, W: int, P: int) -> dict[str, tuple[tuple[int, ...], str]]
         "obj_t": ((P, 3), "<f4"),
         "obj_visible": ((P,), "<f4"),
         "obj_mask": ((P, H, W), "u1"),
+        "obj_px_all": ((P,), "<i4"),
+        "obj_bbox": ((P, 4), "<i4"),
         "index": ((), "<i8"),
     }
 
