@@ -381,3 +381,37 @@ def test_composite_depth_scale_is_the_shards_own(root: Path, tmp_path: Path):
             px = visib & (depth > 0) & (z > 0)
             errs.append(np.median(np.abs(depth[px] - z[px])))
     assert len(errs) >= 3 and max(errs) < 3.0  # mm (0.25 mm steps, sensor noise)
+
+
+def test_scene_gt_coco_of_a_written_scene(tmp_path: Path):
+    """calc_gt_coco's rules on a scene written here: an instance with an empty mask_visib has
+    no annotation (and takes no id), `ignore` below 10 % visible, ids from 1."""
+    from enroll.dataset import write_png
+    from enroll.export.bop import write_scene_coco
+
+    scene = tmp_path / COMPOSITE_SPLIT / "000000"
+    full = np.zeros((6, 8), np.uint8)
+    full[1:5, 2:7] = 255
+    visib = [full.copy(), np.zeros_like(full), full.copy()]
+    visib[2][1:5, 2:6] = 0  # 4 of 20 pixels seen: visib_fract 0.2
+    visib[0][1:5, 3:7] = 0  # 4 of 20: but say 0.05 in the info, below the bar
+    gt = {"3": [{"obj_id": 1}, {"obj_id": 1}, {"obj_id": 1}]}
+    info = {"3": [{"visib_fract": 0.05}, {"visib_fract": 0.0}, {"visib_fract": 0.2}]}
+    scene.mkdir(parents=True)
+    (scene / "scene_gt.json").write_text(json.dumps(gt))
+    (scene / "scene_gt_info.json").write_text(json.dumps(info))
+    write_png(scene / "rgb" / "000003.png", np.zeros((6, 8, 3), np.uint8))
+    for k, v in enumerate(visib):
+        write_png(scene / "mask" / f"000003_{k:06d}.png", full)
+        write_png(scene / "mask_visib" / f"000003_{k:06d}.png", v)
+    write_scene_coco(scene, [1], "obj")
+    coco = json.loads((scene / "scene_gt_coco.json").read_text())
+    assert [im["id"] for im in coco["images"]] == [3]
+    assert coco["images"][0]["file_name"] == "rgb/000003.png"
+    assert (coco["images"][0]["width"], coco["images"][0]["height"]) == (8, 6)
+    anns = coco["annotations"]
+    assert [a["id"] for a in anns] == [1, 2]  # the empty instance is skipped
+    assert [a["ignore"] for a in anns] == [True, False]
+    assert [a["area"] for a in anns] == [4, 4]
+    assert [a["bbox"] for a in anns] == [[2, 1, 5, 4]] * 2  # the full mask's, +1 (COCO)
+    assert coco["info"]["description"] == f"obj_{COMPOSITE_SPLIT}"
