@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -158,3 +162,20 @@ def test_mock_calibration_then_capture_uses_it(
         "2",
     )
     assert code == 1 and "another camera" in err
+
+
+@pytest.mark.parametrize("after_s", [0.05, 0.3])
+def test_ctrl_c_while_the_command_starts_is_one_line(tmp_path: Path, after_s: float) -> None:
+    """A Ctrl-C while the CLI's libraries load (seconds on a busy machine) is one line, exit 130;
+    the entry point must import the CLI inside its handler."""
+    run = subprocess.Popen(
+        [sys.executable, "-m", "enroll", "info", "--root", str(tmp_path)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    time.sleep(after_s)  # importing open3d, h5py and cv2 takes longer than this
+    run.send_signal(signal.SIGINT)
+    _, e = run.communicate(timeout=60)
+    assert run.returncode == 130, e
+    assert "Traceback" not in e and len(e.strip().splitlines()) == 1, e

@@ -21,6 +21,7 @@ from enroll.errors import StorageError
 from enroll.shards import PoseShards, read_manifest, verify
 from enroll.synth.compositor import PoseConfig
 from enroll.synth.run import SynthConfig, synthesize
+from enroll.synth.writer import SCHEMA_VERSION
 from tests.disks import fill, small_disk
 from tests.synth_helpers import synth_root
 
@@ -452,15 +453,19 @@ def test_a_broken_manifest_is_one_line_for_verify_and_resume(
 def test_the_reader_refuses_a_schema_version_it_does_not_know(clean: Path, tmp_path: Path) -> None:
     d = _copy(clean, tmp_path / "m")
     assert len(PoseShards(d, "train")) == 24
-    _edit_manifest(d, lambda m: m.update(schema_version=3))
-    with pytest.raises(StorageError, match="schema version 3, this reader knows 2"):
-        PoseShards(d, "train")
-    _edit_manifest(d, lambda m: m.update(schema_version=2))
+    new, old = SCHEMA_VERSION + 1, SCHEMA_VERSION - 1
+    for v in (new, old):  # a newer writer's, and the one before /seg had obj_px_all
+        _edit_manifest(d, lambda m: m.update(schema_version=v))
+        with pytest.raises(
+            StorageError, match=f"schema version {v}, this reader knows {SCHEMA_VERSION}"
+        ):
+            PoseShards(d, "train")
+    _edit_manifest(d, lambda m: m.update(schema_version=SCHEMA_VERSION))
     with h5py.File(d / "train-00001.h5", "r+") as f:  # one shard of a newer writer
-        f["pose"].attrs["schema_version"] = 3
+        f["pose"].attrs["schema_version"] = new
     ds = PoseShards(d, "train")
     ds[0]  # shard 0 is of this version
-    with pytest.raises(StorageError, match="train-00001.h5: schema version 3"):
+    with pytest.raises(StorageError, match=f"train-00001.h5: schema version {new}"):
         ds[SHARD]
 
 

@@ -310,13 +310,11 @@ def _seg_depth_scale(ds, folder: Path) -> float:
 def _composite_info(s, j: int, full: np.ndarray, visib: np.ndarray) -> dict:
     """scene_gt_info of pasted object j of the scene row s, as calc_gt_info computes it: the
     whole silhouette's pixel count and unclipped box from the compositor (`obj_px_all`,
-    `obj_bbox`; a shard written before them has only the silhouette in the image, `full`),
-    px_count_valid on the silhouette in the image, visib_fract = visible / all, both boxes
-    [-1] * 4 when nothing is visible (the toolkit's rule)."""
+    `obj_bbox`), px_count_valid on the silhouette in the image, visib_fract = visible / all,
+    both boxes [-1] * 4 when nothing is visible (the toolkit's rule)."""
     info = _info(full, visib, s["depth"])
-    if "obj_px_all" in s:
-        info["px_count_all"] = int(s["obj_px_all"][j])
-        info["bbox_obj"] = [int(v) for v in s["obj_bbox"][j]]
+    info["px_count_all"] = int(s["obj_px_all"][j])
+    info["bbox_obj"] = [int(v) for v in s["obj_bbox"][j]]
     n_all, n_vis = info["px_count_all"], info["px_count_visib"]
     info["visib_fract"] = float(n_vis / n_all) if n_all else 0.0
     if n_vis == 0:

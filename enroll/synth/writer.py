@@ -36,7 +36,9 @@ import numpy as np
 from enroll.errors import InvalidInputError, StorageError
 from enroll.fileio import atomic_path
 
-SCHEMA_VERSION = 2
+# 3: /seg gained obj_px_all and obj_bbox, and its scenes compose by depth (a version-2 scene shard
+# has neither, so readers refuse it and `synthesize --resume` rewrites it)
+SCHEMA_VERSION = 3
 COMPRESSIONS = ("none", "lzf", "gzip", "blosc-lz4", "blosc-zstd")
 IMAGE_FIELDS = ("rgb", "mask", "depth", "label", "instance", "obj_mask")
 COLOUR_FIELDS = ("rgb",)
