@@ -65,3 +65,35 @@ def test_the_camera_stands_where_the_rig_options_put_it() -> None:
         centre = inv_T(T_cam_table)[:3, 3]  # the camera in the table frame
         want = MockRigConfig().camera_distance_m if d is None else d
         assert abs(np.linalg.norm(centre - look_at) - want) < 1e-6
+
+
+def test_a_second_calibration_of_one_root_is_refused(tmp_path: Path) -> None:
+    """One rig.json writer: while another process holds the root's lock, calibrate is refused
+    at once, before the plate turns, naming the holder."""
+    import subprocess
+    import sys
+
+    from enroll.calib.session import run_calibration
+    from enroll.errors import BusyError
+
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import sys, time; from enroll.fileio import writer_lock\n"
+            f"with writer_lock({str(tmp_path)!r}, 'enroll calibrate'):\n"
+            "    print('held', flush=True); time.sleep(60)",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert holder.stdout is not None and holder.stdout.readline().strip() == "held"
+        with pytest.raises(
+            BusyError, match=rf"in use by another enroll calibrate \(pid {holder.pid}"
+        ):
+            run_calibration(RigOptions(backend="mock"), tmp_path, ask=lambda m: None)
+    finally:
+        holder.kill()
+        holder.wait()
+    assert not (tmp_path / "rig.json").exists()

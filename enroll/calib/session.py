@@ -10,6 +10,7 @@ from enroll.calib.calibrate import CalibConfig, Progress, calibrate
 from enroll.calib.rigfile import RigCalibration, write_rig
 from enroll.dataset import ensure_writable
 from enroll.devices.select import RigOptions, make_rig
+from enroll.fileio import writer_lock
 
 
 @dataclass(frozen=True)
@@ -28,6 +29,7 @@ def run_calibration(
     """Calibrate the rig `opts` describes and write `<root>/rig.json`. A fit that fails the
     quality bars raises CalibrationError and writes nothing."""
     ensure_writable(root)  # before the plate turns, not after the fit
-    with make_rig(opts, ask) as rig:
-        calib = calibrate(rig, config, progress)
-    return CalibrationRun(calib, write_rig(root, calib))
+    with writer_lock(root, "enroll calibrate"):  # one rig.json writer
+        with make_rig(opts, ask) as rig:
+            calib = calibrate(rig, config, progress)
+        return CalibrationRun(calib, write_rig(root, calib))
