@@ -217,6 +217,38 @@ class Clouds:
 
 
 @dataclass(frozen=True)
+class Mesh:
+    """Build the object's model: a closed, coloured triangle mesh (object frame, metres) fused
+    from every aligned sequence, as <object>/mesh.ply and mesh.glb, with mesh.json saying how it
+    was made and from which alignment. Run it again after the alignment changes (the mesh is then
+    stale, and export refuses it)."""
+
+    object: str
+    """Name of the object."""
+    root: Path = Path("datasets")
+    """Where enrolled objects live."""
+
+    def run(self) -> None:
+        from enroll.dataset import ObjectDir
+        from enroll.mesh import build_mesh
+
+        obj = ObjectDir(self.root, self.object)
+        with _progress() as bar:
+            task = bar.add_task("mesh", total=None)
+
+            def shown(step: str, done: int, total: int) -> None:
+                bar.update(task, description=step, completed=done, total=total)
+
+            rec = build_mesh(obj, progress=shown)
+        closed = "[green]closed[/green]" if rec.closed else "[red]not closed[/red]"
+        out.print(f"[green]✓[/green] {obj.path / 'mesh.ply'} (and mesh.glb, mesh.json)")
+        out.print(
+            f"{rec.faces} faces, {closed}, unseen {100 * rec.unseen_fraction:.1f} % of the surface, "
+            f"fit to the cloud {rec.fit_mm['median']:.2f} mm median, {rec.seconds:.1f} s"
+        )
+
+
+@dataclass(frozen=True)
 class Info:
     """Show what is enrolled under the root and what each object still lacks."""
 
@@ -239,7 +271,9 @@ class Info:
                 "no objects enrolled yet: enroll capture --object NAME (--backend mock to try)"
             )
             return
-        t = Table("object", "class", "sequences", "views", "calibrated", "clouds", "aligned")
+        t = Table(
+            "object", "class", "sequences", "views", "calibrated", "clouds", "aligned", "mesh"
+        )
         t.columns[0].no_wrap = True
         for o in s.objects:
             seqs = ", ".join(map(str, o.sequences)) or "-"
@@ -253,6 +287,7 @@ class Info:
                 "yes" if o.calibrated else "no",
                 str(o.clouds),
                 "yes" if o.aligned else "no",
+                o.mesh,
             )
         out.print(t)
         for o in s.objects:
@@ -549,6 +584,7 @@ Command = Union[
     Annotated[Calibrate, tyro.conf.subcommand("calibrate")],
     Annotated[Capture, tyro.conf.subcommand("capture")],
     Annotated[Clouds, tyro.conf.subcommand("clouds")],
+    Annotated[Mesh, tyro.conf.subcommand("mesh")],
     Annotated[Info, tyro.conf.subcommand("info")],
     Annotated[Backgrounds, tyro.conf.subcommand("backgrounds")],
     Annotated[Synthesize, tyro.conf.subcommand("synthesize")],

@@ -8,6 +8,7 @@ from pathlib import Path
 from enroll.calib.rigfile import CalibrationError, read_rig
 from enroll.dataset import ObjectDir, list_objects
 from enroll.errors import StorageError
+from enroll.mesh.record import CURRENT, mesh_status
 
 
 @dataclass(frozen=True)
@@ -21,6 +22,7 @@ class ObjectSummary:
     clouds: int  # complete sequences with cloud.ply
     aligned: bool
     model_cloud: bool
+    mesh: str  # enroll.mesh: "missing", "stale" (built before the alignment or captures changed), "current"
     missing: tuple[str, ...]  # next steps, in order, as commands or plain words
 
 
@@ -61,6 +63,9 @@ def summarize_object(obj: ObjectDir) -> ObjectSummary:
         missing.append(f"clouds: enroll clouds --object {obj.name}")
     if seqs and not aligned:
         missing.append("alignment of the sequences (alignment.json)")
+    mesh = mesh_status(obj)
+    if aligned and mesh != CURRENT:
+        missing.append(f"the mesh ({mesh}): enroll mesh --object {obj.name}")
     return ObjectSummary(
         name=obj.name,
         class_id=rec.class_id if rec else 0,
@@ -71,6 +76,7 @@ def summarize_object(obj: ObjectDir) -> ObjectSummary:
         clouds=clouds,
         aligned=aligned,
         model_cloud=model,
+        mesh=mesh,
         missing=tuple(missing),
     )
 
