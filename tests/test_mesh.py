@@ -1,0 +1,181 @@
+"""`enroll mesh`: a closed, coloured mesh from a simulated capture, measured against the true mesh;
+its record's staleness; the command's one-line errors."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+from rigs import capture_small
+from synth_helpers import write_true_alignment
+
+from enroll.cli import main
+from enroll.clouds import write_object_clouds
+from enroll.dataset import ObjectDir, ObjectRecord, write_json
+from enroll.devices.mock import demo_mesh
+from enroll.errors import StorageError
+from enroll.geometry import make_T, rot_axis
+from enroll.mesh import CURRENT, MISSING, STALE, build_mesh, mesh_status, read_mesh
+from enroll.mesh.closing import is_closed
+from enroll.mesh.colour import weighted_median
+from enroll.mesh.quality import SurfaceFigures, compare_surfaces
+from enroll.mesh.render import colour_error, render_view
+from enroll.synth.source import load_source
+
+OBJECT = "epsom_salts"
+
+
+def within_bar(f: SurfaceFigures) -> bool:
+    """The issue's bars (median <= 0.4 mm, p95 <= 1.2 / 1.5 mm, F-score at 1 mm >= 0.95)."""
+    return (
+        f.accuracy_median_mm <= 0.4
+        and f.completeness_median_mm <= 0.4
+        and f.accuracy_p95_mm <= 1.2
+        and f.completeness_p95_mm <= 1.5
+        and f.fscore >= 0.95
+    )
+
+
+@pytest.fixture(scope="module")
+def obj(tmp_path_factory: pytest.TempPathFactory) -> ObjectDir:
+    """Two sequences of 6 views (320x240) of the epsom salts, aligned to the truth (mesh frame =
+    object frame), with their clouds, and the mesh built from them."""
+    o, _, _ = capture_small(tmp_path_factory.mktemp("mesh"), OBJECT, 2, seed=4, views=6)
+    write_true_alignment(o.root, OBJECT)
+    write_object_clouds(o)
+    build_mesh(o)
+    return o
+
+
+def test_a_closed_mesh_lies_on_the_true_surface(obj: ObjectDir) -> None:
+    rec = json.loads((obj.path / "mesh.json").read_text())
+    assert rec["closed"] and rec["method"] == "poisson" and rec["views"] == 12
+    mesh = read_mesh(obj)
+    assert is_closed(mesh) and len(mesh.faces) <= 100_000 and len(mesh.faces) == rec["faces"]
+    glb = trimesh.load(str(obj.path / "mesh.glb"), force="mesh")
+    assert len(glb.faces) == len(mesh.faces)
+    figures = compare_surfaces(mesh, demo_mesh(OBJECT))
+    assert within_bar(figures), figures
+    # two resting poses of a box see all but slivers of it
+    assert 0.0 <= rec["unseen_fraction"] < 0.02
+
+
+def test_the_colour_matches_the_captured_views(obj: ObjectDir) -> None:
+    mesh = read_mesh(obj)
+    views = load_source(obj.root, OBJECT).views
+    errors = []
+    for v in views[::3]:
+        colour, _, mask = v.load()
+        errors.append(
+            colour_error(render_view(mesh, v.K, v.width, v.height, v.T_cam_obj), colour, mask)
+        )
+    assert np.median(errors) <= 12.0, errors
+    # the label's colours are kept, not averaged to grey
+    assert np.ptp(np.asarray(mesh.visual.vertex_colors)[:, :3], axis=0).max() > 100
+
+
+def test_changed_clouds_or_a_missing_file_make_the_mesh_stale_or_missing(
+    obj: ObjectDir, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert mesh_status(obj) == CURRENT
+    cloud = obj.sequence(0).path / "cloud.ply"
+    data = cloud.read_bytes()
+    cloud.write_bytes(data + b"\n")
+    try:
+        assert mesh_status(obj) == STALE
+        assert main(["info", "--root", str(obj.root)]) == 0
+        out = capsys.readouterr().out
+        assert "stale" in out and f"enroll mesh --object {OBJECT}" in out
+    finally:
+        cloud.write_bytes(data)
+    assert mesh_status(obj) == CURRENT
+    record = obj.path / "mesh.json"
+    saved = record.read_bytes()
+    record.unlink()
+    try:
+        assert mesh_status(obj) == STALE  # a mesh without its record is not trusted
+    finally:
+        record.write_bytes(saved)
+    ply = obj.path / "mesh.ply"
+    kept = ply.read_bytes()
+    ply.unlink()
+    try:
+        assert mesh_status(obj) == MISSING
+        with pytest.raises(StorageError, match="missing"):
+            read_mesh(obj)
+    finally:
+        ply.write_bytes(kept)
+    assert mesh_status(obj) == CURRENT
+
+
+def test_a_changed_symmetry_makes_the_mesh_stale(obj: ObjectDir) -> None:
+    path = obj.path / "alignment.json"
+    good = path.read_text()
+    assert mesh_status(obj) == CURRENT
+    d = json.loads(good)
+    d["symmetry"] = {"continuous": [{"axis": [0, 0, 1]}], "discrete": []}
+    write_json(path, d)
+    try:
+        assert mesh_status(obj) == STALE
+    finally:
+        path.write_text(good)
+    assert mesh_status(obj) == CURRENT
+
+
+def test_the_weighted_median_passes_a_highlight_by() -> None:
+    # one vertex seen in five views, two of them on the lamp's highlight; another seen once
+    idx = np.array([0, 0, 0, 0, 0, 1])
+    rgb = np.array(
+        [[90, 40, 20], [250, 250, 250], [92, 41, 22], [255, 255, 255], [88, 39, 19], [7, 8, 9]],
+        float,
+    )
+    w = np.array([0.9, 0.3, 0.8, 0.3, 0.7, 1.0])
+    out = weighted_median(idx, rgb, w, 3)
+    np.testing.assert_array_equal(out[0], [90, 40, 20])
+    np.testing.assert_array_equal(out[1], [7, 8, 9])
+    assert np.isnan(out[2]).all()
+    # weights count: heavy highlights win
+    out = weighted_median(idx, rgb, np.array([0.1, 0.9, 0.1, 0.9, 0.1, 1.0]), 2)
+    assert out[0, 0] >= 250
+
+
+def test_mesh_command_errors_are_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = ["mesh", "--object", OBJECT, "--root", str(tmp_path)]
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    assert "not enrolled" in err and "Traceback" not in err and err.count("error:") == 1
+    ObjectDir(tmp_path, OBJECT).write_record(ObjectRecord(OBJECT, 1))
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    assert "capture it first" in err and "Traceback" not in err and err.count("error:") == 1
+
+
+# last: it leaves the module's mesh stale
+
+
+def test_a_pose_turned_3_degrees_makes_the_mesh_stale_and_fail_the_bar(obj: ObjectDir) -> None:
+    path = obj.path / "alignment.json"
+    good = path.read_text()
+    d = json.loads(good)
+    T = np.array(d["sequences"]["seq_001"]["T_obj_plate"])
+    d["sequences"]["seq_001"]["T_obj_plate"] = (
+        make_T(rot_axis([1, 0, 0], np.deg2rad(3.0)), np.zeros(3)) @ T
+    ).tolist()
+    write_json(path, d)
+    try:
+        assert mesh_status(obj) == STALE
+        with pytest.raises(
+            StorageError, match=f"stale .*alignment changed.*enroll mesh --object {OBJECT}"
+        ):
+            read_mesh(obj)
+        assert build_mesh(obj).closed and mesh_status(obj) == CURRENT
+        assert not within_bar(compare_surfaces(read_mesh(obj), demo_mesh(OBJECT)))
+    finally:
+        path.write_text(good)
+    # built from the turned pose, the mesh is stale again once the pose is put back
+    assert mesh_status(obj) == STALE
