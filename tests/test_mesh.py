@@ -23,6 +23,7 @@ from enroll.mesh.closing import is_closed
 from enroll.mesh.colour import weighted_median
 from enroll.mesh.quality import SurfaceFigures, compare_surfaces
 from enroll.mesh.render import colour_error, render_view
+from enroll.scoring import mask_iou
 from enroll.synth.source import load_source
 
 OBJECT = "epsom_salts"
@@ -153,6 +154,66 @@ def test_mesh_command_errors_are_one_line(
     assert main(argv) == 1
     err = capsys.readouterr().err
     assert "capture it first" in err and "Traceback" not in err and err.count("error:") == 1
+
+
+def _read_ply_faces_mm(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(vertices mm, colours, faces) of an ASCII PLY as bop_toolkit's inout.load_ply parses it
+    (x y z nx ny nz red green blue, then 'element face' rows '3 a b c')."""
+    lines = path.read_text().splitlines()
+    n = next(int(x.split()[2]) for x in lines if x.startswith("element vertex"))
+    f = next(int(x.split()[2]) for x in lines if x.startswith("element face"))
+    assert "property list uchar int vertex_indices" in lines
+    start = lines.index("end_header") + 1
+    v = np.array([[float(t) for t in r.split()] for r in lines[start : start + n]])
+    faces = np.array([[int(t) for t in r.split()] for r in lines[start + n : start + n + f]])
+    assert len(faces) and (faces[:, 0] == 3).all()
+    return v[:, :3], v[:, 6:9], faces[:, 1:]
+
+
+def _true_silhouette(mesh: trimesh.Trimesh, K: np.ndarray, T_cam_obj: np.ndarray, w: int, h: int):
+    """The true mesh at the true pose, ray-cast by open3d's own pinhole rays (not enroll's)."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(
+        o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
+        o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)),
+    )
+    rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
+        o3d.core.Tensor(K), o3d.core.Tensor(T_cam_obj), w, h
+    )
+    return np.isfinite(scene.cast_rays(rays)["t_hit"].numpy())
+
+
+def test_the_bop_export_s_model_is_the_mesh_and_mask_its_silhouette(
+    obj: ObjectDir, tmp_path: Path
+) -> None:
+    from enroll.dataset import read_png
+    from enroll.export.bop import REAL_SPLIT, export_bop
+
+    out = tmp_path / "bop"
+    export_bop(obj.root, OBJECT, out)
+    mesh = read_mesh(obj)
+    for folder in ("models", "models_eval"):
+        v, rgb, faces = _read_ply_faces_mm(out / folder / "obj_000001.ply")
+        assert len(faces) == len(mesh.faces) and faces.max() < len(v)
+        np.testing.assert_allclose(v, mesh.vertices * 1000.0, atol=1e-3)  # millimetres
+        np.testing.assert_array_equal(rgb, np.asarray(mesh.visual.vertex_colors)[:, :3])
+    truth_mesh = demo_mesh(OBJECT)
+    ious = []
+    for s in (0, 1):
+        scene = out / REAL_SPLIT / f"{s:06d}"
+        truth = obj.sequence(s).load_ground_truth()["views"]
+        cams = json.loads((scene / "scene_camera.json").read_text())
+        captured = obj.sequence(s).record().views
+        for im in range(len(truth)):
+            K = np.reshape(cams[str(im)]["cam_K"], (3, 3))
+            full = read_png(scene / "mask" / f"{im:06d}_000000.png") > 0
+            visib = read_png(scene / "mask_visib" / f"{im:06d}_000000.png") > 0
+            T = np.array(truth[im]["T_cam_obj"])
+            ious.append(mask_iou(full, _true_silhouette(truth_mesh, K, T, *full.shape[::-1])))
+            np.testing.assert_array_equal(visib, obj.sequence(s).load_mask(captured[im]))
+    assert min(ious) >= 0.97, ious
 
 
 # last: it leaves the module's mesh stale

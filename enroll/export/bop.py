@@ -3,8 +3,10 @@ docs/bop_datasets_format.md, the JSON edition), so BOP-reading trainers take it 
 
     <out>/
       camera.json                    cx, cy, fx, fy, width, height, depth_scale (of the capture)
-      models/obj_OOOOOO.ply          the model cloud, millimetres (ASCII PLY: x y z nx ny nz rgb)
+      models/obj_OOOOOO.ply          the object's mesh (enroll mesh), millimetres (ASCII PLY:
+                                     x y z nx ny nz rgb per vertex, triangles)
       models/models_info.json        {"O": {diameter, min_x.., size_x.., symmetries_*}}
+      models_eval/obj_OOOOOO.ply     the same mesh (BOP's evaluation models)
       train_real/SSSSSS/             one scene per captured sequence (real images)
       train_composite/SSSSSS/        the composite scenes (with --scenes / <obj>_scenes shards)
         scene_camera.json            {"IMID": {"cam_K": 9 row-major, "depth_scale": mm per unit}}
@@ -14,6 +16,10 @@ docs/bop_datasets_format.md, the JSON edition), so BOP-reading trainers take it 
                                        "visib_fract"}]}
         rgb/IMID.png  depth/IMID.png  mask/IMID_GTID.png  mask_visib/IMID_GTID.png
 
+The mesh must be current (built from the present alignment and captures): a missing or stale
+one is built first (`enroll.mesh.build_mesh`, into the object's folder). In the captured scenes
+`mask/` is the mesh's full silhouette ray-cast at the view's pose (amodal, as bop_toolkit renders
+it) and `mask_visib/` the capture's own mask (the part the camera saw).
 Image and ground-truth ids are 6-digit; GTID is the instance's index in scene_gt.json's list.
 The model frame is the alignment's object frame (the poses are in it), not BOP's bounding-box
 centre. In the composite scenes `mask/` is each pasted object's full silhouette as the shard keeps
@@ -32,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from enroll.errors import InvalidInputError, StorageError
+from enroll.fileio import atomic_path
 
 log = logging.getLogger(__name__)
 
@@ -71,24 +78,33 @@ def bbox_xywh(mask: np.ndarray) -> list[int]:
     return [x0, y0, int(xs.max()) - x0 + 1, int(ys.max()) - y0 + 1]
 
 
-def write_ply_mm(path: Path, points_m: np.ndarray, normals: np.ndarray, colors: np.ndarray) -> None:
-    """ASCII PLY in millimetres with normals and uchar colours (what bop_toolkit's
-    inout.load_ply reads), and an empty face list."""
+def write_ply_mm(
+    path: Path,
+    points_m: np.ndarray,
+    normals: np.ndarray,
+    colors: np.ndarray,
+    faces: np.ndarray | None = None,
+) -> None:
+    """ASCII PLY in millimetres with normals, uchar colours and (F, 3) triangles (what
+    bop_toolkit's inout.load_ply reads). points_m, normals: (N, 3); colors: (N, 3) in [0, 1]."""
     path.parent.mkdir(parents=True, exist_ok=True)
     n = len(points_m)
+    tri = np.zeros((0, 3), np.int64) if faces is None else np.asarray(faces, np.int64)
     head = (
-        "ply\nformat ascii 1.0\ncomment enroll model cloud, millimetres\n"
+        "ply\nformat ascii 1.0\ncomment enroll object model, millimetres\n"
         f"element vertex {n}\nproperty float x\nproperty float y\nproperty float z\n"
         "property float nx\nproperty float ny\nproperty float nz\n"
         "property uchar red\nproperty uchar green\nproperty uchar blue\n"
-        "element face 0\nproperty list uchar int vertex_indices\nend_header\n"
+        f"element face {len(tri)}\nproperty list uchar int vertex_indices\nend_header\n"
     )
     rgb = np.clip(np.round(colors * 255), 0, 255).astype(int)
     rows = [
         f"{p[0]:.4f} {p[1]:.4f} {p[2]:.4f} {q[0]:.5f} {q[1]:.5f} {q[2]:.5f} {c[0]} {c[1]} {c[2]}"
         for p, q, c in zip(points_m * 1000.0, normals, rgb)
     ]
-    path.write_text(head + "\n".join(rows) + ("\n" if rows else ""))
+    rows += [f"3 {a} {b} {c}" for a, b, c in tri.tolist()]
+    with atomic_path(path) as tmp:
+        tmp.write_text(head + "\n".join(rows) + ("\n" if rows else ""))
 
 
 def models_info(points_mm: np.ndarray, spec) -> dict:
@@ -162,15 +178,11 @@ def export_bop(
     """Write the BOP dataset of object `name` under `out` (see the module doc). scenes: a
     segmentation shard folder (default <root>/shards/<name>_scenes when it exists)."""
     from enroll.align.state import ALIGNMENT_FILE, read_alignment_file
-    from enroll.clouds import MODEL_FILE, read_cloud
     from enroll.dataset import ObjectDir
     from enroll.synth.source import load_source
 
     obj = ObjectDir(root, name)
     src = load_source(root, name)  # refuses what is not enrolled, calibrated and aligned
-    model_path = obj.path / MODEL_FILE
-    if not model_path.exists():
-        raise StorageError(f"{model_path} is missing: run enroll clouds --object {name}")
     if out.exists() and any(out.iterdir()):
         if not overwrite:
             raise InvalidInputError(f"{out} is not empty: --overwrite to replace it")
@@ -178,14 +190,8 @@ def export_bop(
     out.mkdir(parents=True, exist_ok=True)
     obj_id = src.class_id
 
-    # the model, millimetres
-    cloud = read_cloud(model_path)
-    pts = np.asarray(cloud.points, np.float64)
-    nrm = np.asarray(cloud.normals) if cloud.has_normals() else np.zeros_like(pts)
-    col = np.asarray(cloud.colors) if cloud.has_colors() else np.full_like(pts, 0.5)
-    write_ply_mm(out / "models" / f"obj_{obj_id:06d}.ply", pts, nrm, col)
     spec = read_alignment_file(obj.path / ALIGNMENT_FILE).symmetry
-    _write_json(out / "models" / "models_info.json", {str(obj_id): models_info(pts * 1000, spec)})
+    mesh = _write_models(obj, out, obj_id, spec)
 
     v0 = src.views[0]
     K0 = v0.K
@@ -203,7 +209,7 @@ def export_bop(
     )
 
     n_scenes = n_images = n_inst = 0
-    # captured sequences: one scene each, the object alone on the plate (mask = mask_visib)
+    # captured sequences: one scene each, the object alone on the plate
     seqs = sorted({v.sequence for v in src.views})
     for s in seqs:
         d = out / REAL_SPLIT / f"{s:06d}"
@@ -213,11 +219,12 @@ def export_bop(
             _png(d / "rgb" / f"{im:06d}.png", color)
             _png(d / "depth" / f"{im:06d}.png", depth)
             m = mask.astype(bool)
-            _png(d / "mask" / f"{im:06d}_{0:06d}.png", m.astype(np.uint8) * 255)
+            full = _amodal_mask(mesh, v)
+            _png(d / "mask" / f"{im:06d}_{0:06d}.png", full.astype(np.uint8) * 255)
             _png(d / "mask_visib" / f"{im:06d}_{0:06d}.png", m.astype(np.uint8) * 255)
             cams[str(im)] = _camera_entry(v.K, v.depth_scale)
             gts[str(im)] = [_gt(v.T_cam_obj, obj_id)]
-            infos[str(im)] = [_info(m, m, depth)]
+            infos[str(im)] = [_info(full, m, depth)]
             n_images += 1
             n_inst += 1
         _write_json(d / "scene_camera.json", cams)
@@ -235,6 +242,37 @@ def export_bop(
         raise StorageError(f"{folder} holds no finished scene shards (no manifest.json)")
     log.info("BOP export of %s in %s", name, out)
     return BopResult(out, obj_id, n_scenes, n_images, n_inst)
+
+
+def _current_mesh(obj):
+    """The object's mesh (trimesh, object frame, metres), built first if missing or stale."""
+    from enroll.mesh import CURRENT, build_mesh, mesh_status, read_mesh
+
+    state = mesh_status(obj)
+    if state != CURRENT:
+        log.warning("the mesh of %s is %s: building it (enroll mesh)", obj.name, state)
+        build_mesh(obj)
+    return read_mesh(obj)
+
+
+def _write_models(obj, out: Path, obj_id: int, spec):
+    """models/obj_OOOOOO.ply (the mesh in millimetres, vertex colours and normals, triangles),
+    models_eval/ the same, and models_info.json from it. Returns the mesh (metres)."""
+    mesh = _current_mesh(obj)
+    pts = np.asarray(mesh.vertices, np.float64)
+    colours = np.asarray(mesh.visual.vertex_colors, np.float64)[:, :3] / 255.0
+    for folder in ("models", "models_eval"):
+        ply = out / folder / f"obj_{obj_id:06d}.ply"
+        write_ply_mm(ply, pts, np.asarray(mesh.vertex_normals), colours, mesh.faces)
+    _write_json(out / "models" / "models_info.json", {str(obj_id): models_info(pts * 1000, spec)})
+    return mesh
+
+
+def _amodal_mask(mesh, view) -> np.ndarray:
+    """(H, W) bool: the mesh's full silhouette at a captured view's pose (its T_cam_obj)."""
+    from enroll.mesh.render import render_view
+
+    return render_view(mesh, view.K, view.width, view.height, view.T_cam_obj).hit
 
 
 def _export_scenes(folder: Path, split_dir: Path, obj_id: int, counts):
