@@ -240,3 +240,32 @@ def test_a_pose_turned_3_degrees_makes_the_mesh_stale_and_fail_the_bar(obj: Obje
         path.write_text(good)
     # built from the turned pose, the mesh is stale again once the pose is put back
     assert mesh_status(obj) == STALE
+
+
+def test_a_hidden_vertex_takes_no_colour_from_the_surface_in_front() -> None:
+    """Two boxes on the camera's axis, the near one red, the far one blue (the camera sees only
+    red): the far box's front vertices face the camera inside the mask but are hidden."""
+    from types import SimpleNamespace
+
+    from enroll.mesh.colour import vertex_colours
+
+    near = trimesh.creation.box((0.04, 0.04, 0.01))
+    near.apply_translation([0, 0, 0.05])
+    far = trimesh.creation.box((0.03, 0.03, 0.01))
+    both = trimesh.util.concatenate([near, far])
+    K = np.array([[300.0, 0, 79.5], [0, 300.0, 59.5], [0, 0, 1]])
+    # camera 0.3 m up the object's z, looking down -z
+    T_cam_obj = make_T(np.diag([1.0, -1.0, -1.0]), [0, 0, 0.3])
+    image = np.zeros((120, 160, 3), np.uint8)
+    image[...] = (200, 0, 0)
+    depth = np.full((120, 160), round(0.245 / 0.000125), np.uint16)  # the near box's top
+    view = SimpleNamespace(
+        K=K, width=160, height=120, depth_scale=0.000125, T_cam_obj=T_cam_obj,
+        load=lambda: (image, depth, np.ones((120, 160), bool)),
+    )  # fmt: skip
+    colours, seen, measured = vertex_colours(both, [view], mask_erode_px=0)
+    n_near = len(near.vertices)
+    top_far = np.arange(n_near, len(both.vertices))[both.vertices[n_near:, 2] > 0]
+    top_near = np.nonzero(both.vertices[:n_near, 2] > 0.05)[0]
+    assert seen[top_near].all() and measured[top_near].all()
+    assert not seen[top_far].any() and not measured[top_far].any()
