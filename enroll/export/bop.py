@@ -224,7 +224,7 @@ def export_bop(
             _png(d / "mask_visib" / f"{im:06d}_{0:06d}.png", m.astype(np.uint8) * 255)
             cams[str(im)] = _camera_entry(v.K, v.depth_scale)
             gts[str(im)] = [_gt(v.T_cam_obj, obj_id)]
-            infos[str(im)] = [_info(full, m, depth)]
+            infos[str(im)] = [_info(m, m, depth)]
             n_images += 1
             n_inst += 1
         _write_json(d / "scene_camera.json", cams)
