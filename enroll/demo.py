@@ -1,9 +1,9 @@
 """`enroll demo` as one library call: the whole enrollment on the simulated rig.
 
 calibrate → capture each demo object (3 sequences × 20 views) → align --auto (registration and
-symmetry detection) → render background scenes → synthesize the pose samples (and segmentation
+symmetry detection) → its mesh (enroll mesh) → render background scenes → synthesize the pose samples (and segmentation
 scenes) → the HTML report. Every stage reuses what an earlier run left under the root (rig.json,
-complete sequences, alignment.json, scenes, finished shards), so running it again is cheap and an
+complete sequences, alignment.json, a current mesh, scenes, finished shards), so running it again is cheap and an
 interrupted demo carries on.
 
 Progress is told through `DemoProgress` (the CLI draws a bar per stage); library code never prints.
@@ -29,7 +29,7 @@ that shows every stage at work. `--objects` takes any of the simulated rig's dem
 
 class DemoProgress(Protocol):
     """What a caller hears. `stage` names are stable: "calibrate", "capture <obj>",
-    "align <obj>", "backgrounds", "synthesize <obj>", "scenes", "report"."""
+    "align <obj>", "mesh <obj>", "backgrounds", "synthesize <obj>", "scenes", "report"."""
 
     def stage_started(self, stage: str, total: Optional[int]) -> None: ...
 
@@ -125,6 +125,7 @@ def run_demo(config: DemoConfig, progress: DemoProgress | None = None) -> DemoRe
     from enroll.capture.session import run_capture
     from enroll.dataset import ObjectDir, ensure_writable
     from enroll.devices.select import RigOptions
+    from enroll.mesh import CURRENT, build_mesh, mesh_status
     from enroll.synth.backgrounds import render_backgrounds, scene_dirs
     from enroll.synth.compositor import PoseConfig
     from enroll.synth.run import SampleCount, SynthConfig, scenes_name, synthesize
@@ -204,6 +205,16 @@ def run_demo(config: DemoConfig, progress: DemoProgress | None = None) -> DemoRe
             r = run_auto(obj)
             fits = ", ".join(f"{r.best.fitness:.2f}" for r in r.registrations.values())
             done(stage, t0, f"symmetry {r.state.snapshot.symmetry.describe()}; fitness {fits}")
+
+        stage = f"mesh {name}"
+        t0 = time.perf_counter()
+        p.stage_started(stage, None)
+        if mesh_status(obj) == CURRENT:
+            done(stage, t0, "mesh.ply kept")
+        else:
+            m = build_mesh(obj)
+            closed = "closed" if m.closed else "NOT closed"
+            done(stage, t0, f"{m.faces} faces, {closed}, unseen {100 * m.unseen_fraction:.1f} %")
 
     # 4. background scenes
     t0 = time.perf_counter()

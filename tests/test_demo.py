@@ -49,6 +49,7 @@ def test_small_demo_runs_every_stage_and_reuses_them(tmp_path, tmp_path_factory)
     align = json.loads((obj / "alignment.json").read_text())
     assert set(align["sequences"]) == {"seq_000", "seq_001"}
     assert (obj / "model.ply").exists()
+    assert json.loads((obj / "mesh.json").read_text())["closed"]
     assert len(list((root / "backgrounds").glob("scene_*"))) == 2
     shards = r.shards["hand_weight"]
     assert verify(shards).ok
@@ -67,6 +68,7 @@ def test_small_demo_runs_every_stage_and_reuses_them(tmp_path, tmp_path_factory)
         "calibrate",
         "capture hand_weight",
         "align hand_weight",
+        "mesh hand_weight",
         "backgrounds",
         "synthesize hand_weight",
         "scenes",
@@ -84,6 +86,7 @@ def test_small_demo_runs_every_stage_and_reuses_them(tmp_path, tmp_path_factory)
     assert notes["calibrate"] == "rig.json kept"
     assert notes["capture hand_weight"] == "2 sequences kept"
     assert notes["align hand_weight"] == "alignment.json kept"
+    assert notes["mesh hand_weight"] == "mesh.ply kept"
     assert notes["backgrounds"] == "2 scenes kept"
     assert "(0 of" in notes["synthesize hand_weight"]  # no shard written again
     assert r2.shards == r.shards
