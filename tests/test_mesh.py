@@ -269,3 +269,26 @@ def test_a_hidden_vertex_takes_no_colour_from_the_surface_in_front() -> None:
     top_near = np.nonzero(both.vertices[:n_near, 2] > 0.05)[0]
     assert seen[top_near].all() and measured[top_near].all()
     assert not seen[top_far].any() and not measured[top_far].any()
+
+
+def test_closing_fills_a_cut_rim_and_keeps_every_large_piece() -> None:
+    from enroll.mesh.closing import clean, close_holes
+
+    # an open tube (a surface cut by Poisson's bounding box looks like this): both rims closed
+    tube = trimesh.creation.cylinder(radius=0.02, height=0.05, sections=32)
+    side = np.abs(tube.face_normals[:, 2]) < 0.5
+    open_tube = trimesh.Trimesh(tube.vertices, tube.faces[side], process=True)
+    assert not open_tube.is_watertight
+    closed = close_holes(open_tube)
+    assert is_closed(closed)
+    assert closed.volume == pytest.approx(np.pi * 0.02**2 * 0.05, rel=0.02)
+    # a dumbbell whose bar no view measured: two weights kept, a noise bubble dropped
+    a = trimesh.creation.icosphere(3, 0.03)
+    b = trimesh.creation.icosphere(3, 0.03)
+    b.apply_translation([0.12, 0, 0])
+    bubble = trimesh.creation.icosphere(1, 0.002)
+    bubble.apply_translation([0.06, 0.05, 0])
+    parts = trimesh.util.concatenate([a, b, bubble])
+    kept = clean(parts.vertices, parts.faces)
+    assert is_closed(kept) and len(kept.split(only_watertight=False)) == 2
+    assert len(kept.faces) == len(a.faces) + len(b.faces)

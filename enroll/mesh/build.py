@@ -21,7 +21,7 @@ import trimesh
 from enroll.dataset import ObjectDir
 from enroll.errors import EnrollError, StorageError
 from enroll.fileio import atomic_path, remove_stale_temps, writer_lock
-from enroll.mesh.closing import clean, is_closed, limit_faces
+from enroll.mesh.closing import clean, hull, is_closed, limit_faces
 from enroll.mesh.colour import unseen_fraction, vertex_colours
 from enroll.mesh.quality import distances_to
 from enroll.mesh.record import (
@@ -67,17 +67,17 @@ class MeshConfig:
             raise EnrollError("max_faces must be at least 100")
 
 
-def _closed_surface(cloud, config: MeshConfig) -> tuple[trimesh.Trimesh, int]:
-    mesh = None
+def _closed_surface(cloud, config: MeshConfig) -> tuple[trimesh.Trimesh, str, int]:
+    """(mesh, method, Poisson depth used; 0 for the hull)."""
     for depth in range(config.poisson_depth, config.min_depth - 1, -1):
         v, f = poisson_surface(cloud, depth, config.poisson_scale, config.point_weight)
         mesh = limit_faces(clean(v, f), config.max_faces)
         if is_closed(mesh):
-            return mesh, depth
+            return mesh, "poisson", depth
         log.info("Poisson at depth %d is not closed; trying %d", depth, depth - 1)
-    log.warning("no Poisson depth gave a closed surface; keeping depth %d's", config.min_depth)
-    assert mesh is not None
-    return mesh, config.min_depth
+    # A closed model is the contract (renderers, BOP's tools): a hull says less, and says so
+    log.warning("no Poisson depth gave a closed surface: using the cloud's convex hull")
+    return hull(np.asarray(cloud.points)), "convex_hull", 0
 
 
 def build_mesh(
@@ -106,7 +106,7 @@ def build_mesh(
         cloud = model_cloud(obj)
         if progress:
             progress("surface", 0, 1)
-        mesh, depth = _closed_surface(cloud, config)
+        mesh, method, depth = _closed_surface(cloud, config)
         colours, _seen, measured = vertex_colours(
             mesh,
             src.views,
@@ -118,7 +118,7 @@ def build_mesh(
         mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=colours)
         fit = distances_to(np.asarray(cloud.points), mesh) * 1e3
         rec = MeshRecord(
-            method="poisson",
+            method=method,
             parameters={**asdict(config), "depth_used": depth},
             faces=int(len(mesh.faces)),
             vertices=int(len(mesh.vertices)),
