@@ -145,6 +145,7 @@ def test_real_scenes_hold_the_true_poses_in_mm_and_the_masks(root: Path, bop: Pa
         uvw = (pts @ R.T + t.T) @ K.T
         uv = np.round(uvw[:, :2] / uvw[:, 2:]).astype(int)
         mask = read_png(scene / "mask_visib" / f"{im:06d}_000000.png") > 0
+        full = read_png(scene / "mask" / f"{im:06d}_000000.png") > 0
         inside = mask[uv[:, 1].clip(0, mask.shape[0] - 1), uv[:, 0].clip(0, mask.shape[1] - 1)]
         assert inside.mean() > 0.9
         depth = read_png(scene / "depth" / f"{im:06d}.png")
@@ -153,10 +154,16 @@ def test_real_scenes_hold_the_true_poses_in_mm_and_the_masks(root: Path, bop: Pa
         z_mm = np.median(depth[mask & (depth > 0)]) * cams[im]["depth_scale"]
         assert abs(z_mm - t[2, 0]) < 150
         (inf,) = infos[im]
-        assert inf["px_count_all"] == inf["px_count_visib"] == int(mask.sum())
-        assert inf["visib_fract"] == 1.0
-        assert inf["px_count_valid"] == int((mask & (depth > 0)).sum())
-        assert inf["bbox_obj"] == inf["bbox_visib"] == bbox_xywh(mask)
+        # calc_gt_info's counts: all over the model's silhouette (mask/, the object is in the
+        # image), visible over mask_visib, which lies within it
+        assert not (mask & ~full).any()
+        assert inf["px_count_all"] == int(full.sum()) and inf["px_count_visib"] == int(mask.sum())
+        assert (
+            inf["visib_fract"] == pytest.approx(mask.sum() / full.sum())
+            and inf["visib_fract"] > 0.9
+        )
+        assert inf["px_count_valid"] == int((full & (depth > 0)).sum())
+        assert inf["bbox_obj"] == bbox_xywh(full) and inf["bbox_visib"] == bbox_xywh(mask)
 
 
 def test_composite_scenes_hold_every_pasted_instance(root: Path, bop: Path):
@@ -339,6 +346,31 @@ def test_the_composite_scenes_agree_with_the_toolkits_calc_gt_info(bop: Path):
     assert got["box"] <= 2
     assert got["all"] <= 0.05
     assert got["iou"] >= 0.85
+
+
+def test_the_captured_scenes_agree_with_the_toolkits_calc_gt_info(bop: Path):
+    """The real split's scene_gt_info against calc_gt_info run on the true mesh: the export's
+    counts and boxes come from the reconstructed mesh, its visible part from the capture."""
+    from enroll.devices.mock.objects import demo_mesh
+
+    got = toolkit_check(bop, REAL_SPLIT, demo_mesh(NAME))
+    print(f"\n{NAME} {REAL_SPLIT}: {got}")
+    assert got["n"] >= 8  # every captured view
+    assert got["visib"] <= 0.05
+    assert got["all"] <= 0.05
+    assert got["iou"] >= 0.85
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="issue 19: the box from the reconstructed mesh is up to 4 px from calc_gt_info's on the "
+    "true mesh; not yet split between the reconstruction and the pixel-centre conventions (the "
+    "export ray-casts at integer pixel coordinates, the toolkit's renderer at +0.5)",
+)
+def test_the_captured_scenes_boxes_are_within_2_px_of_the_toolkits(bop: Path):
+    from enroll.devices.mock.objects import demo_mesh
+
+    assert toolkit_check(bop, REAL_SPLIT, demo_mesh(NAME))["box"] <= 2
 
 
 def test_composite_depth_scale_is_the_shards_own(root: Path, tmp_path: Path):

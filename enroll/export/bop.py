@@ -229,13 +229,13 @@ def export_bop(
             color, depth, mask = v.load()
             _png(d / "rgb" / f"{im:06d}.png", color)
             _png(d / "depth" / f"{im:06d}.png", depth)
-            m = mask.astype(bool)
-            full = _amodal_mask(mesh, v)
+            full, info = _captured_info(mesh, v, mask.astype(bool), depth)
             _png(d / "mask" / f"{im:06d}_{0:06d}.png", full.astype(np.uint8) * 255)
-            _png(d / "mask_visib" / f"{im:06d}_{0:06d}.png", m.astype(np.uint8) * 255)
+            visib = mask.astype(bool) & full
+            _png(d / "mask_visib" / f"{im:06d}_{0:06d}.png", visib.astype(np.uint8) * 255)
             cams[str(im)] = _camera_entry(v.K, v.depth_scale)
             gts[str(im)] = [_gt(v.T_cam_obj, obj_id)]
-            infos[str(im)] = [_info(m, m, depth)]
+            infos[str(im)] = [info]
             n_images += 1
             n_inst += 1
         _write_json(d / "scene_camera.json", cams)
@@ -288,6 +288,30 @@ def _amodal_mask(mesh, view) -> np.ndarray:
     from enroll.mesh.render import render_view
 
     return render_view(mesh, view.K, view.width, view.height, view.T_cam_obj).hit
+
+
+def _captured_info(mesh, view, seen: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, dict]:
+    """mask/ ((H, W) bool, the mesh's silhouette in the image) and scene_gt_info of a captured
+    view, as calc_gt_info computes them from the model: px_count_all and bbox_obj over the whole
+    silhouette (on a canvas three times the image, the image in its middle, when it reaches the
+    image's edge: a truncated object counts its pixels outside and its box is not clipped); the
+    visible part is the capture's mask `seen` within the silhouette, so visib_fract <= 1."""
+    from enroll.mesh.render import render_view
+
+    full = _amodal_mask(mesh, view)
+    info = _info(full, seen & full, depth)
+    if full[0].any() or full[-1].any() or full[:, 0].any() or full[:, -1].any():
+        h, w = full.shape
+        K3 = np.array(view.K, np.float64, copy=True)
+        K3[0, 2] += w
+        K3[1, 2] += h
+        big = render_view(mesh, K3, 3 * w, 3 * h, view.T_cam_obj).hit
+        x0, y0, bw, bh = bbox_xywh(big)
+        info["px_count_all"] = int(big.sum())
+        info["bbox_obj"] = [x0 - w, y0 - h, bw, bh]
+        n_all = info["px_count_all"]
+        info["visib_fract"] = float(info["px_count_visib"] / n_all) if n_all else 0.0
+    return full, info
 
 
 def _export_scenes(folder: Path, split_dir: Path, obj_id: int, counts):
