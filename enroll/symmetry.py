@@ -132,6 +132,42 @@ class SymmetrySpec:
         D = R_b @ R_a.T
         return float(np.degrees(rotation_angle(self.nearest(D).T @ D)))
 
+    # ------------------------------------------------------------ changing frame
+
+    def fixed_directions(self) -> np.ndarray:
+        """(3, k) orthonormal columns spanning the points every element keeps in place: k = 3
+        with no symmetry, 1 with a single axis (continuous or n-fold, the axis), 0 when two
+        axes meet (a point: the origin). The axes all pass through the object frame's origin,
+        so the origin may move only along these and the symmetry still be this spec's."""
+        rows = [np.array(g, np.float64) - np.eye(3) for g in self.discrete]
+        a = self.axis()
+        if a is not None:
+            rows.append(np.eye(3) - np.outer(a, a))  # a turn about a keeps only a's line
+        if not rows:
+            return np.eye(3)
+        _, sv, Vt = np.linalg.svd(np.concatenate(rows))
+        return Vt[sv < 1e-6].T.copy()
+
+    def moved(self, T_new_old: np.ndarray) -> SymmetrySpec:
+        """The same symmetry in a new object frame, where a point p of the old frame is
+        T_new_old · p (4, 4): every element G of the old frame is T G T⁻¹ in the new one, i.e.
+        axes a -> R a and rotations G -> R G Rᵀ (R = T_new_old's rotation), about axes through
+        the old origin, which must therefore stay on them (its new place, T_new_old's
+        translation, along `fixed_directions` of the result); else InvalidInputError."""
+        T = np.asarray(T_new_old, np.float64)
+        R, t = T[:3, :3], T[:3, 3]
+        axes = tuple(tuple(float(x) for x in _unit(R @ np.array(a))) for a in self.continuous)
+        group = tuple(_rows(R @ np.array(g) @ R.T) for g in self.discrete)
+        spec = SymmetrySpec(axes, group)
+        B = spec.fixed_directions()
+        off = t - B @ (B.T @ t)
+        if float(np.linalg.norm(off)) > 1e-6:
+            raise InvalidInputError(
+                f"the object frame's origin would leave the symmetry axes ({spec.describe()}) "
+                f"by {np.linalg.norm(off) * 1e3:.1f} mm"
+            )
+        return spec
+
     # ------------------------------------------------------------ text and JSON
 
     def describe(self) -> str:

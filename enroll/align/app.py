@@ -24,19 +24,19 @@ import viser
 from enroll.align.access import Address, Gate, check_address, new_token, viser_server
 from enroll.align.auto import (
     LOOP_WARN_DEG,
+    align_all,
     ambiguous,
-    auto_align,
     center_frame,
     fits_modulo,
-    loop_closure,
     merged_model,
     prepare_all,
+    principal_axes_frame,
     propose_symmetry,
+    z_up_frame,
 )
 from enroll.align.registration import Prepared, Registration, RegistrationConfig, refine
 from enroll.align.save import hold, save_alignment
 from enroll.align.state import AlignmentState, SequenceFit, restore
-from enroll.align.symmetry import principal_frame
 from enroll.align.views import SequenceData, load_object
 from enroll.dataset import ObjectDir
 from enroll.errors import EnrollError, InvalidInputError
@@ -211,7 +211,19 @@ class AlignApp:
         return cb
 
     def _object_dragged(self) -> None:
-        self.state.set_object_frame(_matrix(self.obj_ctl.wxyz, self.obj_ctl.position))
+        self._move_frame(_matrix(self.obj_ctl.wxyz, self.obj_ctl.position), "object frame moved")
+
+    def _move_frame(self, T_ref_obj: np.ndarray, what: str) -> None:
+        """A frame button or the object gizmo: the frame moves, the symmetry with it."""
+        before = self.state.snapshot.symmetry
+        T = self.state.set_object_frame(T_ref_obj)
+        self._sync()
+        text = what
+        if not before.is_none:
+            text += f"; symmetry now {self.state.snapshot.symmetry.describe()} in the new frame"
+        if np.linalg.norm(T[:3, 3] - T_ref_obj[:3, 3]) > 1e-6:
+            text += " (the origin kept on its axes)"
+        self._say(text)
 
     def _sync(self) -> None:
         """Put every gizmo where the state says (after undo, registration, restore)."""
@@ -298,22 +310,22 @@ class AlignApp:
         self._say("auto-aligning…")
         t = time.perf_counter()
         try:
-            regs = auto_align(self.data, self.state, self.prepared(), self.config)
+            # what `align --auto` does (one Undo takes it all back): the same margins
+            done = align_all(self.data, self.state, self.prepared(), self.config)
         except Exception as e:  # a failed registration leaves the person's poses as they were
             log.exception("auto-align failed")
             raise EnrollError(f"auto-align failed ({e}); the poses are unchanged") from e
+        regs = done.registrations
         self._regs.update(regs)
         self._alt_index = {n: 0 for n in regs}
-        # the loop's error shared out as part of this Auto-align (one Undo takes back both)
-        loops = loop_closure(self.prepared(), self.state, self.config, share=True)
         self._sync()
-        worst = min(r.margin for r in regs.values())
+        fits = {n: self.state.snapshot.fits[n] for n in regs}
+        worst = min(f.margin for f in fits.values() if f.margin is not None)
         text = f"auto-aligned in {time.perf_counter() - t:.1f} s; smallest margin {worst:.3f}"
-        # ambiguous modulo the symmetry set: a symmetric object's twin answers are one answer
-        close = ambiguous(fits_modulo(regs, self.state))
-        if close:
-            text += f" (ambiguous: {', '.join(close)}; step through the close hypotheses)"
-        for loop in loops:
+        if done.detection is not None:
+            text += f"; symmetry {self.state.snapshot.symmetry.describe()} (proposed)"
+        text += self._ambiguity(fits)
+        for loop in done.loops:
             if loop.deg > LOOP_WARN_DEG:
                 text += f"; {loop.a} and {loop.b} disagreed by {loop.deg:.1f}°"
                 text += " (shared out: check both)" if loop.shared else " (one is wrong)"
@@ -358,29 +370,39 @@ class AlignApp:
         path, model = save_alignment(self.obj, self.state)
         self._say(f"saved {path.name} and {model.name}")
 
+    @staticmethod
+    def _ambiguity(fits: dict[str, SequenceFit]) -> str:
+        """The warning `align --auto` gives (`ambiguous` over the same margins), or ""."""
+        close = ambiguous(fits)
+        if not close:
+            return ""
+        return f" (ambiguous: {', '.join(close)}; step through the close hypotheses)"
+
+    def _refits(self, spec: SymmetrySpec, T_ref_obj: np.ndarray) -> dict[str, SequenceFit]:
+        """The margins modulo a new symmetry (in frame T_ref_obj) of the sequences whose fit is
+        still their last Auto-align's (not since refined or stepped to another hypothesis)."""
+        now = self.state.snapshot.fits
+        regs = {
+            n: r
+            for n, r in self._regs.items()
+            if now[n].fitness == r.best.fitness and now[n].rmse_m == r.best.rmse_m
+        }
+        return fits_modulo(regs, self.state, spec, T_ref_obj)
+
     def _center(self) -> None:
         T = self.state.snapshot.T_ref_obj
-        self.state.set_object_frame(center_frame(self.data, self.state, T[:3, :3]))
-        self._sync()
+        self._move_frame(center_frame(self.data, self.state, T[:3, :3]), "origin at the centre")
 
     def _axes(self) -> None:
-        m = merged_model(self.data, self.state)
-        c, U = principal_frame(np.asarray(m.points), up=np.array([0.0, 0.0, 1.0]))
-        self.state.set_object_frame(make_T(U, c))
-        self._sync()
+        self._move_frame(principal_axes_frame(self.data, self.state), "principal axes")
 
     def _z_up(self) -> None:
-        T = self.state.snapshot.T_ref_obj.copy()
-        x = T[:3, 0] - T[2, 0] * np.array([0.0, 0.0, 1.0])
-        x = np.array([1.0, 0.0, 0.0]) if np.linalg.norm(x) < 1e-6 else x / np.linalg.norm(x)
-        z = np.array([0.0, 0.0, 1.0])
-        self.state.set_object_frame(make_T(np.stack([x, np.cross(z, x), z], 1), T[:3, 3]))
-        self._sync()
+        self._move_frame(z_up_frame(self.state.snapshot.T_ref_obj), "z up")
 
     def _detect(self) -> None:
         det = propose_symmetry(self.data, self.state, self._prepared)
-        self.state.set_object_frame(det.T_points_obj)
-        self.state.set_symmetry(det.spec)
+        fits = self._refits(det.spec, det.T_points_obj)
+        self.state.set_frame_and_symmetry(det.T_points_obj, det.spec, fits)
         lines = [f"proposed: **{det.spec.describe()}** (object frame set to its axes)", ""]
         lines += ["| axis | kind | residual mm | |", "|---|---|---|---|"]
         for c in det.candidates:
@@ -390,14 +412,17 @@ class AlignApp:
             )
         self.sym_report.content = "\n".join(lines)
         self._sync()
+        self._say(f"symmetry: {det.spec.describe()} (detected)" + self._ambiguity(fits))
 
     def _apply_symmetry(self) -> None:
         try:
             spec = SymmetrySpec.parse(self.sym_text.value)
         except InvalidInputError as e:
             raise EnrollError(str(e)) from e
-        self.state.set_symmetry(spec)
-        self._say(f"symmetry: {spec.describe()}")
+        fits = self._refits(spec, self.state.snapshot.T_ref_obj)
+        self.state.set_symmetry(spec, fits)
+        self._sync()
+        self._say(f"symmetry: {spec.describe()}" + self._ambiguity(fits))
 
     def _preview(self) -> None:
         for h in self.preview:

@@ -24,7 +24,7 @@ from enroll.align.registration import (
 )
 from enroll.align.save import hold, save_alignment
 from enroll.align.state import AlignmentState, SequenceFit
-from enroll.align.symmetry import Detection, Refuted, detect
+from enroll.align.symmetry import Detection, Refuted, detect, principal_frame
 from enroll.align.views import SequenceData, load_object
 from enroll.dataset import ObjectDir
 from enroll.geometry import inv_T, make_T, quat_from_R, rot_axis, rotation_angle, transform_points
@@ -98,10 +98,6 @@ def merged_model(
     return merged.voxel_down_sample(voxel_m)
 
 
-def fit_of(r: Registration) -> SequenceFit:
-    return SequenceFit(r.best.fitness, r.best.rmse_m, r.margin)
-
-
 def prepare_all(
     data: list[SequenceData], config: RegistrationConfig = RegistrationConfig(), workers: int = 2
 ) -> dict[str, Prepared]:
@@ -117,7 +113,8 @@ def auto_align(
     config: RegistrationConfig = RegistrationConfig(),
     workers: int = 2,
 ) -> dict[str, Registration]:
-    """Register every sequence onto the reference and set the poses as one undoable step.
+    """Register every sequence onto the reference and set the poses as one undoable step,
+    their margins modulo the state's symmetry (`fits_modulo`).
 
     The sequences are prepared and registered in `workers` threads: most of the time goes
     to k-d tree queries and array arithmetic, which release the GIL, and each registration
@@ -128,10 +125,64 @@ def auto_align(
         ref = prepared[state.reference]
         others = [d.name for d in data if d.name != state.reference]
         regs = dict(zip(others, pool.map(lambda n: register(prepared[n], ref, config), others)))
-    state.set_poses(
-        {n: r.best.T_b_a for n, r in regs.items()}, {n: fit_of(r) for n, r in regs.items()}
-    )
+    state.set_poses({n: r.best.T_b_a for n, r in regs.items()}, fits_modulo(regs, state))
     return regs
+
+
+@dataclass(frozen=True)
+class Aligned:
+    """What `align_all` did: registrations (sequence name -> Registration), the symmetry
+    detection (None when the state's own symmetry was kept), the loops (`loop_closure`);
+    register_seconds, register_cpu_seconds: the registrations' wall and CPU time."""
+
+    registrations: dict[str, Registration]
+    detection: Detection | None
+    loops: tuple[Loop, ...]
+    register_seconds: float = 0.0
+    register_cpu_seconds: float = 0.0
+
+
+def align_all(
+    data: list[SequenceData],
+    state: AlignmentState,
+    prepared: dict[str, Prepared],
+    config: RegistrationConfig = RegistrationConfig(),
+    spec: SymmetrySpec | None = None,
+) -> Aligned:
+    """Auto-align, the app's button and `align --auto` alike, as one undoable step: register
+    every sequence, then the symmetry and object frame (`spec` in the detected frame; else the
+    state's symmetry in its frame when it has one, the person's; else the detected ones), then
+    the margins modulo that symmetry (`fits_modulo`, the one margin both report, save and warn
+    by), then the loops' error shared out."""
+    t, c = time.perf_counter(), time.process_time()
+    regs = auto_align(data, state, prepared, config)
+    t, c = time.perf_counter() - t, time.process_time() - c
+    det = None
+    if spec is not None or state.snapshot.symmetry.is_none:
+        det = propose_symmetry(data, state, prepared)
+        state.set_frame_and_symmetry(
+            det.T_points_obj, spec if spec is not None else det.spec, amend=True
+        )
+        state.set_poses({}, fits_modulo(regs, state), amend=True)
+    loops = loop_closure(prepared, state, config, share=True)
+    return Aligned(regs, det, loops, t, c)
+
+
+def principal_axes_frame(data: list[SequenceData], state: AlignmentState) -> np.ndarray:
+    """(4, 4) T_ref_obj at the merged cloud's centre, its axes the principal ones (largest
+    spread first, each signed up where it can)."""
+    m = merged_model(data, state)
+    c, U = principal_frame(np.asarray(m.points), up=np.array([0.0, 0.0, 1.0]))
+    return make_T(U, c)
+
+
+def z_up_frame(T_ref_obj: np.ndarray) -> np.ndarray:
+    """(4, 4) T_ref_obj turned so its z is the plate's up, its x the old x laid flat (the
+    plate's x when the old x was vertical); the origin stays."""
+    x = T_ref_obj[:3, 0] - T_ref_obj[2, 0] * np.array([0.0, 0.0, 1.0])
+    x = np.array([1.0, 0.0, 0.0]) if np.linalg.norm(x) < 1e-6 else x / np.linalg.norm(x)
+    z = np.array([0.0, 0.0, 1.0])
+    return make_T(np.stack([x, np.cross(z, x), z], 1), T_ref_obj[:3, 3])
 
 
 def propose_symmetry(
@@ -200,14 +251,21 @@ def margin_modulo(r: Registration, spec: SymmetrySpec, T_ref_obj: np.ndarray) ->
     return 1.0
 
 
-def fits_modulo(regs: Mapping[str, Registration], state: AlignmentState) -> dict[str, SequenceFit]:
+def fits_modulo(
+    regs: Mapping[str, Registration],
+    state: AlignmentState,
+    spec: SymmetrySpec | None = None,
+    T_ref_obj: np.ndarray | None = None,
+) -> dict[str, SequenceFit]:
     """Each registration's fit, its margin taken modulo the state's symmetry in its object
-    frame: the margin that matters is to the best answer the symmetry does not make the same."""
+    frame (or `spec` in the frame T_ref_obj (4, 4), about to be set): the margin that matters
+    is to the best answer the symmetry does not make the same. The one margin enroll reports,
+    saves and warns by (`ambiguous`), in the app as in `align --auto`."""
     snap = state.snapshot
+    spec = snap.symmetry if spec is None else spec
+    T = snap.T_ref_obj if T_ref_obj is None else T_ref_obj
     return {
-        n: SequenceFit(
-            r.best.fitness, r.best.rmse_m, margin_modulo(r, snap.symmetry, snap.T_ref_obj)
-        )
+        n: SequenceFit(r.best.fitness, r.best.rmse_m, margin_modulo(r, spec, T))
         for n, r in regs.items()
     }
 
@@ -298,22 +356,20 @@ def _run_auto(
     state.autosave_enabled = False  # one write at the end
     t1, c1 = time.perf_counter(), time.process_time()
     prepared = prepare_all(data, config)
-    regs = auto_align(data, state, prepared, config)
-    t_reg, c_reg = time.perf_counter() - t1, time.process_time() - c1
-    det = propose_symmetry(data, state, prepared)
-    state.set_object_frame(det.T_points_obj)
-    state.set_symmetry(spec if spec is not None else det.spec)
-    state.set_poses({}, fits_modulo(regs, state))
-    loops = loop_closure(prepared, state, config, share=True)
+    t_prep, c_prep = time.perf_counter() - t1, time.process_time() - c1
+    done = align_all(data, state, prepared, config, spec)
+    regs, det, loops = done.registrations, done.detection, done.loops
+    t_reg, c_reg = t_prep + done.register_seconds, c_prep + done.register_cpu_seconds
     if save:
         save_alignment(obj, state)
+    fits = state.snapshot.fits
     for n, r in regs.items():
         log.info(
             "%s: fitness %.2f, rmse %.2f mm, margin %.3f (%s)",
             n,
             r.best.fitness,
             r.best.rmse_m * 1e3,
-            r.margin,
+            fits[n].margin,
             r.best.source,
         )
     for loop in loops:
@@ -328,8 +384,10 @@ __all__ = [
     "LOOP_SHARE_MAX_DEG",
     "LOOP_SHARE_MAX_M",
     "LOOP_WARN_DEG",
+    "Aligned",
     "AutoResult",
     "Loop",
+    "align_all",
     "ambiguous",
     "auto_align",
     "center_frame",
@@ -338,6 +396,8 @@ __all__ = [
     "margin_modulo",
     "merged_model",
     "prepare_all",
+    "principal_axes_frame",
     "propose_symmetry",
     "run_auto",
+    "z_up_frame",
 ]

@@ -221,16 +221,44 @@ class AlignmentState:
             new_f.update(fits)
             self._change(replace(s, T_ref=new_p, fits=new_f), amend=amend)
 
-    def set_object_frame(self, T_ref_obj: np.ndarray) -> None:
+    def set_object_frame(self, T_ref_obj: np.ndarray) -> np.ndarray:
+        """Move the object frame to T_ref_obj (4, 4), the symmetry with it: the symmetry is the
+        object's, so it is expressed in the new frame (`SymmetrySpec.moved`), and its axes,
+        which pass through the frame's origin, keep it on them (the origin asked for is moved
+        onto them, `on_axes`). Returns the frame set. One undoable step: Undo restores both."""
         T = np.asarray(T_ref_obj, np.float64)
         if not is_rigid(T, atol=1e-5):
             raise InvalidInputError("the object frame is not a rigid transform")
         with self._lock:
-            self._change(replace(self._now, T_ref_obj=T.copy()))
+            s = self._now
+            T_new = on_axes(s.symmetry, s.T_ref_obj, T)
+            spec = s.symmetry.moved(inv_T(T_new) @ s.T_ref_obj)
+            self._change(replace(s, T_ref_obj=T_new, symmetry=spec))
+            return T_new.copy()
 
-    def set_symmetry(self, spec: SymmetrySpec) -> None:
+    def set_frame_and_symmetry(
+        self,
+        T_ref_obj: np.ndarray,
+        spec: SymmetrySpec,
+        fits: dict[str, SequenceFit] | None = None,
+        amend: bool = False,
+    ) -> None:
+        """A new object frame (4, 4) with a symmetry already expressed in it (a detection's),
+        and optionally the fits that go with that symmetry (margins modulo it), as one step."""
+        T = np.asarray(T_ref_obj, np.float64)
+        if not is_rigid(T, atol=1e-5):
+            raise InvalidInputError("the object frame is not a rigid transform")
         with self._lock:
-            self._change(replace(self._now, symmetry=spec))
+            s = self._now
+            new_f = {**s.fits, **(fits or {})}
+            self._change(replace(s, T_ref_obj=T.copy(), symmetry=spec, fits=new_f), amend=amend)
+
+    def set_symmetry(self, spec: SymmetrySpec, fits: dict[str, SequenceFit] | None = None) -> None:
+        """The symmetry (in the object frame) and optionally the fits whose margins are taken
+        modulo it, as one step."""
+        with self._lock:
+            s = self._now
+            self._change(replace(s, symmetry=spec, fits={**s.fits, **(fits or {})}))
 
     def undo(self) -> bool:
         """Back one step; False when there is nothing to undo."""
@@ -284,6 +312,19 @@ class AlignmentState:
             write_alignment_file(self.obj_path / ALIGNMENT_FILE, record)
             (self.obj_path / AUTOSAVE_FILE).unlink(missing_ok=True)
         return record
+
+
+def on_axes(spec: SymmetrySpec, T_ref_old: np.ndarray, T_ref_new: np.ndarray) -> np.ndarray:
+    """(4, 4) T_ref_new with its origin moved onto the symmetry axes of `spec` (given in the
+    frame T_ref_old): the origin's step, as the old frame sees it, keeps only its part along
+    `spec.fixed_directions()` (all of it without symmetry, the part along a single axis, none
+    when axes meet). The rotation is T_ref_new's."""
+    B = spec.fixed_directions()
+    R_old, o_old = T_ref_old[:3, :3], T_ref_old[:3, 3]
+    step = R_old.T @ (T_ref_new[:3, 3] - o_old)
+    out = np.array(T_ref_new, np.float64, copy=True)
+    out[:3, 3] = o_old + R_old @ (B @ (B.T @ step))
+    return out
 
 
 def restore(state: AlignmentState) -> str | None:
