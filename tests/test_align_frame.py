@@ -158,3 +158,43 @@ def test_each_frame_button_saves_a_symmetry_the_model_keeps(weight: ObjectDir, b
     assert state.undo()
     np.testing.assert_array_equal(state.snapshot.T_ref_obj, before.T_ref_obj)
     assert state.snapshot.symmetry == before.symmetry
+
+
+# ---------------------------------------------------------------- the one margin
+
+
+def test_the_margin_is_to_the_best_answer_the_symmetry_does_not_make_the_same() -> None:
+    """margin_modulo, the one margin the app and --auto save and warn by: a symmetric twin is
+    no runner-up, a stepped-to hypothesis gets its own margin, and moving the frame with its
+    symmetry changes nothing."""
+    from enroll.align.auto import fits_modulo, margin_modulo
+    from enroll.align.registration import Hypothesis, Registration
+
+    T_ref_obj = make_T(rot_axis(np.array([1.0, 0.0, 0.0]), 0.4), np.array([0.1, 0.0, 0.05]))
+
+    def turned(axis: list[float], angle: float, score: float) -> Hypothesis:
+        # the object turned about its own axis (through its origin), seen in the ref frame
+        M = T_ref_obj @ make_T(rot_axis(np.array(axis), angle), np.zeros(3)) @ inv_T(T_ref_obj)
+        return Hypothesis(M, (1.0 - score) / 3.0, 0.0, 0.5, 0.001, "test")
+
+    hs = (turned([0, 0, 1], 0.0, 1.0), turned([0, 0, 1], np.pi, 0.99), turned([1, 0, 0], 1.5, 0.5))
+    assert [round(h.score, 6) for h in hs] == [1.0, 0.99, 0.5]
+    r = Registration(hs[0], hs, 0.0)
+    z2, none = SymmetrySpec.parse("z:2"), SymmetrySpec()
+    assert margin_modulo(r, z2, T_ref_obj) == pytest.approx(0.5)  # the twin is no runner-up
+    assert margin_modulo(r, none, T_ref_obj) == pytest.approx(0.01)
+    assert margin_modulo(r, z2, T_ref_obj, chosen=1) == pytest.approx(0.49)
+    assert margin_modulo(r, none, T_ref_obj, chosen=1) == pytest.approx(-0.01)
+    assert margin_modulo(r, z2, T_ref_obj, chosen=2) == pytest.approx(-0.5)
+    # the frame turned and slid along the axis, the symmetry with it: the same margins
+    T_new_old = make_T(rot_axis(np.array([0.3, -1.0, 0.2]), 1.1), np.zeros(3))
+    T_new_old[:3, 3] = T_new_old[:3, :3] @ np.array([0.0, 0.0, 0.03])
+    moved = z2.moved(T_new_old)
+    for i in range(3):
+        assert margin_modulo(r, moved, T_ref_obj @ inv_T(T_new_old), i) == pytest.approx(
+            margin_modulo(r, z2, T_ref_obj, i)
+        )
+    state = AlignmentState(["a", "b"], "a")
+    state.set_frame_and_symmetry(T_ref_obj, z2)
+    fit = fits_modulo({"b": r}, state, chosen={"b": 1})["b"]
+    assert fit.margin == pytest.approx(0.49) and fit.fitness == hs[1].fitness

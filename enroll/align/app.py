@@ -5,6 +5,9 @@ sequence's cloud hangs under its own 6D transform gizmo and moves as it is dragg
 object-frame gizmo sets the object's origin and axes. Buttons (named so for scripts and tests):
 Auto-align, Refine (ICP), Next hypothesis, Undo, Save; a symmetry panel with Detect symmetry,
 Apply symmetry and Preview symmetry. All tabs share the one state; each change is autosaved.
+Auto-align does what `align --auto` does (`auto.align_all`: with no symmetry set yet it proposes
+one and its frame), so both save the same margins and warn alike. The frame buttons and the
+object gizmo move the symmetry with the frame (`AlignmentState.set_object_frame`).
 
 Only the person who started it can connect (a session token in the link, the page's own origin:
 `enroll.align.access`), and the app holds the object folder's writer lock while it runs, so a
@@ -354,7 +357,8 @@ class AlignApp:
         i = (self._alt_index.get(name, 0) + 1) % min(len(r.alternatives), 5)
         self._alt_index[name] = i
         h = r.alternatives[i]
-        self.state.set_pose(name, h.T_b_a, SequenceFit(h.fitness, h.rmse_m, h.score - r.best.score))
+        (fit,) = fits_modulo({name: r}, self.state, chosen={name: i}).values()
+        self.state.set_pose(name, h.T_b_a, fit)
         self._sync()
         self._say(
             f"{name}: hypothesis {i + 1} ({h.source}), score {h.score:.3f} vs best {r.best.score:.3f}"
@@ -380,14 +384,16 @@ class AlignApp:
 
     def _refits(self, spec: SymmetrySpec, T_ref_obj: np.ndarray) -> dict[str, SequenceFit]:
         """The margins modulo a new symmetry (in frame T_ref_obj) of the sequences whose fit is
-        still their last Auto-align's (not since refined or stepped to another hypothesis)."""
+        still the hypothesis Auto-align or Next hypothesis left them at (not since refined)."""
         now = self.state.snapshot.fits
+        chosen = {n: self._alt_index.get(n, 0) for n in self._regs}
         regs = {
             n: r
             for n, r in self._regs.items()
-            if now[n].fitness == r.best.fitness and now[n].rmse_m == r.best.rmse_m
+            if (now[n].fitness, now[n].rmse_m)
+            == (r.alternatives[chosen[n]].fitness, r.alternatives[chosen[n]].rmse_m)
         }
-        return fits_modulo(regs, self.state, spec, T_ref_obj)
+        return fits_modulo(regs, self.state, spec, T_ref_obj, chosen)
 
     def _center(self) -> None:
         T = self.state.snapshot.T_ref_obj

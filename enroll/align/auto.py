@@ -238,16 +238,22 @@ def center_frame(data: list[SequenceData], state: AlignmentState, axes: np.ndarr
     return make_T(axes, np.asarray(m.points).mean(0))
 
 
-def margin_modulo(r: Registration, spec: SymmetrySpec, T_ref_obj: np.ndarray) -> float:
-    """Best score minus that of the best alternative that is not the best turned by a
-    symmetry element (object frame T_ref_obj (4, 4) in the reference's plate frame); 1.0 when
-    every alternative is."""
+def margin_modulo(
+    r: Registration, spec: SymmetrySpec, T_ref_obj: np.ndarray, chosen: int = 0
+) -> float:
+    """The chosen alternative's score (the best's by default) minus that of the best other
+    alternative that is not it turned by a symmetry element (object frame T_ref_obj (4, 4) in
+    the reference's plate frame); 1.0 when every other is. Negative for a hypothesis worse
+    than a distinct one. The same for the same symmetry in any frame (`SymmetrySpec.moved`)."""
     T_obj_ref = np.linalg.inv(T_ref_obj)
-    for h in r.alternatives[1:]:
-        # the alternative's pose of s relative to the best, as a motion of the object
-        D = T_obj_ref @ h.T_b_a @ np.linalg.inv(r.best.T_b_a) @ T_ref_obj
+    pick = r.alternatives[chosen]
+    for j, h in enumerate(r.alternatives):  # best first: the first distinct one is the best
+        if j == chosen:
+            continue
+        # the alternative's pose of s relative to the chosen one, as a motion of the object
+        D = T_obj_ref @ h.T_b_a @ np.linalg.inv(pick.T_b_a) @ T_ref_obj
         if spec.distance_deg(np.eye(3), D[:3, :3]) > 5.0 or np.linalg.norm(D[:3, 3]) > 0.01:
-            return r.best.score - h.score
+            return pick.score - h.score
     return 1.0
 
 
@@ -256,18 +262,22 @@ def fits_modulo(
     state: AlignmentState,
     spec: SymmetrySpec | None = None,
     T_ref_obj: np.ndarray | None = None,
+    chosen: Mapping[str, int] | None = None,
 ) -> dict[str, SequenceFit]:
     """Each registration's fit, its margin taken modulo the state's symmetry in its object
     frame (or `spec` in the frame T_ref_obj (4, 4), about to be set): the margin that matters
     is to the best answer the symmetry does not make the same. The one margin enroll reports,
-    saves and warns by (`ambiguous`), in the app as in `align --auto`."""
+    saves and warns by (`ambiguous`), in the app as in `align --auto`. chosen: sequence name
+    -> the alternative taken (Next hypothesis; default the best)."""
     snap = state.snapshot
     spec = snap.symmetry if spec is None else spec
     T = snap.T_ref_obj if T_ref_obj is None else T_ref_obj
-    return {
-        n: SequenceFit(r.best.fitness, r.best.rmse_m, margin_modulo(r, spec, T))
-        for n, r in regs.items()
-    }
+    out = {}
+    for n, r in regs.items():
+        i = (chosen or {}).get(n, 0)
+        h = r.alternatives[i]
+        out[n] = SequenceFit(h.fitness, h.rmse_m, margin_modulo(r, spec, T, i))
+    return out
 
 
 def loop_closure(

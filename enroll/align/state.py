@@ -2,7 +2,8 @@
 
 State: the reference sequence (fixed), each other sequence's T_ref_s (its plate frame in the
 reference's), the object frame T_ref_obj (in the reference plate frame), the symmetry spec
-(object frame) and each sequence's last registration figures. alignment.json stores
+(object frame: it moves with the frame, `set_object_frame`) and each sequence's last
+registration figures. alignment.json stores
 T_obj_plate[s] = inv(T_ref_obj) · T_ref_s, so `enroll clouds` and synthesis need nothing else.
 
 This module is the one reader and writer of alignment.json (`enroll.clouds` reads through
