@@ -28,7 +28,7 @@ from enroll.align.views import SequenceData, load_object
 from enroll.clouds import MODEL_FILE
 from enroll.dataset import ObjectDir
 from enroll.errors import InvalidInputError
-from enroll.geometry import R_from_quat, inv_T, make_T, rot_axis
+from enroll.geometry import R_from_quat, inv_T, make_T, rot_axis, rotation_angle
 from enroll.symmetry import SymmetrySpec
 
 # ---------------------------------------------------------------- the conjugation
@@ -128,32 +128,35 @@ def symmetry_error_mm(obj: ObjectDir) -> float:
 
 
 @pytest.fixture(scope="module")
-def weight(tmp_path_factory: pytest.TempPathFactory) -> ObjectDir:
-    """hand_weight, aligned by `align --auto`: z:continuous,x:2 about its bar."""
+def weight(tmp_path_factory: pytest.TempPathFactory) -> tuple[ObjectDir, dict[str, bytes]]:
+    """hand_weight, aligned by `align --auto` (z:continuous,x:2 about its bar), and the
+    alignment.json and model.ply it saved, for each test to start from."""
     obj = small_capture(tmp_path_factory, "hand_weight")
     run_auto(obj)
-    return obj
+    return obj, {f: (obj.path / f).read_bytes() for f in (ALIGNMENT_FILE, MODEL_FILE)}
 
 
 @pytest.mark.parametrize("button", list(BUTTONS))
-def test_each_frame_button_saves_a_symmetry_the_model_keeps(weight: ObjectDir, button: str) -> None:
-    data = load_object(weight)
-    state = AlignmentState([d.name for d in data], data[0].name, weight.path)
+def test_each_frame_button_saves_a_symmetry_the_model_keeps(
+    weight: tuple[ObjectDir, dict[str, bytes]], button: str
+) -> None:
+    obj, saved = weight
+    for name, content in saved.items():  # the same start for every button
+        (obj.path / name).write_bytes(content)
+    data = load_object(obj)
+    state = AlignmentState([d.name for d in data], data[0].name, obj.path)
     state.autosave_enabled = False
-    run_auto(weight)  # the same start for every button
     restore(state)
     before = state.snapshot
     assert before.symmetry.describe() == "z:continuous,x:2"
-    assert symmetry_error_mm(weight) <= 2.0
+    assert symmetry_error_mm(obj) <= 2.0
     state.set_object_frame(BUTTONS[button](data, state))
-    save_alignment(weight, state)
+    save_alignment(obj, state)
     moved = state.snapshot
-    turned = np.degrees(
-        np.arccos(
-            np.clip((np.trace(moved.T_ref_obj[:3, :3].T @ before.T_ref_obj[:3, :3]) - 1) / 2, -1, 1)
-        )
-    )
-    assert symmetry_error_mm(weight) <= 2.0, (button, moved.symmetry.describe(), turned)
+    assert symmetry_error_mm(obj) <= 2.0, (button, moved.symmetry.describe())
+    turned = np.degrees(rotation_angle(moved.T_ref_obj[:3, :3].T @ before.T_ref_obj[:3, :3]))
+    if button != "Origin at centre":  # the others turn the frame off the bar
+        assert turned > 10.0, (button, turned)
     # Undo: the frame and the symmetry, both
     assert state.undo()
     np.testing.assert_array_equal(state.snapshot.T_ref_obj, before.T_ref_obj)
