@@ -29,7 +29,9 @@ def poisson_surface(
     """
     if not cloud.has_normals():
         raise ValueError("Poisson needs an oriented cloud (normals)")
+    # one thread: open3d's multithreaded PoissonRecon segfaults now and then (isl-org/Open3D
+    # #6828, #7229; it killed a test run here), and one thread gives the same mesh every run
     mesh, _densities = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
-        cloud, depth=depth, scale=scale, linear_fit=False, point_weight=point_weight
+        cloud, depth=depth, scale=scale, linear_fit=False, point_weight=point_weight, n_threads=1
     )
     return np.asarray(mesh.vertices, np.float64), np.asarray(mesh.triangles, np.int64)
