@@ -87,6 +87,21 @@ def scaled_model(spec: str, out_dir: Path) -> tuple[str, Path]:
     return name, dst
 
 
+def calibrated_jobs(args: argparse.Namespace):
+    """(the temporary folder to keep alive, the root: --root or that folder, calibrated, the
+    mock rig's options, [(name, model path or None for a demo object)]) from --objects and
+    --models (scaled into <root>/models): the set-up bench_align and bench_mesh share."""
+    tmp = tempfile.TemporaryDirectory()
+    root = args.root or Path(tmp.name)
+    rig = RigOptions(backend="mock", camera_distance=args.camera_distance, seed=args.seed)
+    if not (root / "rig.json").exists():
+        run_calibration(rig, root, quiet)
+    jobs: list[tuple[str, Path | None]] = [(n, None) for n in args.objects.split(",") if n]
+    for m in filter(None, args.models.split(",")):
+        jobs.append(scaled_model(m, root / "models"))
+    return tmp, root, rig, jobs
+
+
 def surface_offset_mm(
     D: np.ndarray, surface: np.ndarray, tree: cKDTree, percentile: float = 99.0
 ) -> float:
@@ -113,13 +128,7 @@ def main() -> None:
         if not sep:
             ap.error(f"--symmetry {item!r}: write NAME=SPEC, e.g. torus_textured=y:continuous,x:2")
         true_symmetry[name] = spec
-    tmp = tempfile.TemporaryDirectory()
-    root = args.root or Path(tmp.name)
-    rig = RigOptions(backend="mock", camera_distance=args.camera_distance, seed=args.seed)
-    run_calibration(rig, root, quiet) if not (root / "rig.json").exists() else None
-    jobs: list[tuple[str, Path | None]] = [(n, None) for n in args.objects.split(",") if n]
-    for m in filter(None, args.models.split(",")):
-        jobs.append(scaled_model(m, root / "models"))
+    tmp, root, rig, jobs = calibrated_jobs(args)
     print(f"3 sequences x {args.views} views at 640x480 per object; errors relative to seq_000")
     print(
         f"{'object':<16} {'seq':<8} {'rot deg':>7} {'mm':>6} {'surf mm':>7} {'margin':>7}  "

@@ -30,7 +30,6 @@ import argparse
 import dataclasses
 import resource
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -38,20 +37,18 @@ import numpy as np
 import trimesh
 
 from enroll.align.truth import true_T_obj_plate
-from enroll.calib.session import run_calibration
 from enroll.capture.capture import CaptureConfig
 from enroll.capture.session import run_capture
 from enroll.clouds import Alignment
 from enroll.dataset import ObjectDir, write_json
 from enroll.devices.mock import DEMO_OBJECTS, demo_mesh
-from enroll.devices.select import RigOptions
 from enroll.mesh import build_mesh, read_mesh
 from enroll.mesh.quality import compare_surfaces
 from enroll.mesh.render import colour_error, render_view
 from enroll.synth.source import load_source
 
 sys.path.insert(0, str(Path(__file__).parent))
-from bench_align import scaled_model  # noqa: E402  (one way to scale a model for the rig)
+from bench_align import calibrated_jobs  # noqa: E402  (one set-up of the rig and the models)
 
 
 def quiet(_msg: str) -> None:
@@ -72,14 +69,7 @@ def main() -> None:
     ap.add_argument("--camera-distance", type=float, default=None, metavar="M")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
-    tmp = tempfile.TemporaryDirectory()
-    root = args.root or Path(tmp.name)
-    rig = RigOptions(backend="mock", camera_distance=args.camera_distance, seed=args.seed)
-    if not (root / "rig.json").exists():
-        run_calibration(rig, root, quiet)
-    jobs: list[tuple[str, Path | None]] = [(n, None) for n in args.objects.split(",") if n]
-    for m in filter(None, args.models.split(",")):
-        jobs.append(scaled_model(m, root / "models"))
+    tmp, root, rig, jobs = calibrated_jobs(args)
     print(f"{args.sequences} sequences x {args.views} views at 640x480 per object, true alignment")
     print(
         f"{'object':<18} {'acc med':>7} {'acc p95':>7} {'com med':>7} {'com p95':>7} {'F@1mm':>6} "
