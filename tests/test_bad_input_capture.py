@@ -244,7 +244,7 @@ def test_a_full_disk_during_clouds_keeps_the_old_clouds_byte_identical(
 ) -> None:
     with small_disk(tmp_path, 24 * 1024) as disk:
         shutil.copytree(enrolled / NAME, disk / NAME)
-        clouds = sorted(disk.rglob("*.ply"))
+        clouds = sorted([*disk.rglob("cloud.ply"), *disk.rglob("model.ply")])
         assert len(clouds) == 3  # two sequences' cloud.ply and model.ply
         before = {p: p.read_bytes() for p in clouds}
         assert all(len(b) > 2 * leave_kb * 1024 for b in before.values())

@@ -176,7 +176,8 @@ def test_every_reader_names_a_garbled_sequence_record(
     code, out, err = _run(capsys, "info", "--root", str(root))
     assert code == 0, err
     text = " ".join(out.split())
-    assert "(damaged: 1)" in text and f"cannot read {f}" in text
+    # the repair line, not the table's cell, which wraps at 80 columns
+    assert f"needs repair: seq_001 of epsom_salts is damaged: cannot read {f}" in text
     assert "sequence(s): enroll capture" not in text  # not "capture --resume", which deleted it
 
 

@@ -177,5 +177,8 @@ def test_ctrl_c_while_the_command_starts_is_one_line(tmp_path: Path, after_s: fl
     time.sleep(after_s)  # importing open3d, h5py and cv2 takes longer than this
     run.send_signal(signal.SIGINT)
     _, e = run.communicate(timeout=60)
-    assert run.returncode == 130, e
+    # 130, or death by SIGINT itself (what a shell also shows as 130): CPython re-raises the
+    # signal at exit when it interrupted Python code run from C (pybind11's py::exec while
+    # open3d loads), even though enroll handled it
+    assert run.returncode in (130, -signal.SIGINT), e
     assert "Traceback" not in e and len(e.strip().splitlines()) == 1, e

@@ -212,7 +212,11 @@ def test_the_bop_export_s_model_is_the_mesh_and_mask_its_silhouette(
             visib = read_png(scene / "mask_visib" / f"{im:06d}_000000.png") > 0
             T = np.array(truth[im]["T_cam_obj"])
             ious.append(mask_iou(full, _true_silhouette(truth_mesh, K, T, *full.shape[::-1])))
-            np.testing.assert_array_equal(visib, obj.sequence(s).load_mask(captured[im]))
+            # mask_visib: the capture's mask within the mesh's silhouette (BOP's visible part
+            # lies within mask/), which leaves out only the mask's rim beyond it
+            seen = obj.sequence(s).load_mask(captured[im])
+            np.testing.assert_array_equal(visib, seen & full)
+            assert (seen & ~full).sum() < 0.02 * seen.sum()
     assert min(ious) >= 0.97, ious
 
 

@@ -136,7 +136,11 @@ def staleness(obj: ObjectDir) -> tuple[str, str]:
         return STALE, "the object's alignment.json is missing or unreadable"
     if align != rec.alignment_digest:
         return STALE, "the alignment changed since it was built"
-    if capture_digest(obj) != rec.capture_digest:
+    try:
+        captures = capture_digest(obj)
+    except StorageError as e:  # a damaged sequence: whatever the mesh was built from is gone
+        return STALE, str(e)
+    if captures != rec.capture_digest:
         return STALE, "the captures or clouds changed since it was built"
     return CURRENT, "built from the present alignment and captures"
 
