@@ -59,6 +59,7 @@ def atomic_path(
     *,
     check: Callable[[Path], None] | None = None,
     suffix: str | None = None,
+    durable: bool = True,
 ) -> Iterator[Path]:
     """Yield a fresh temporary path beside `path` to write; on a clean exit, put it in place.
 
@@ -70,6 +71,11 @@ def atomic_path(
 
     suffix: the temporary name's ending (default: `path`'s own), for writers that choose the
         format by the file name.
+    durable: fsync the file (and the folder after the rename), so that a power cut cannot
+        leave the new name on a torn file. Without it the rename is still atomic for every
+        process (a crash or a kill leaves the old file), and a full disk still fails the write
+        itself; only for files whose readers check them whole (the shards' sha256 in their
+        manifest, which verify reads).
     """
     path = Path(path)
     folder = path.parent
@@ -88,11 +94,13 @@ def atomic_path(
     tmp = Path(name)
     try:
         yield tmp
-        _fsync_file(tmp)
+        if durable:
+            _fsync_file(tmp)
         if check is not None:
             check(tmp)
         os.replace(tmp, path)
-        fsync_dir(folder)
+        if durable:
+            fsync_dir(folder)
     except OSError as e:
         _remove(tmp)
         raise StorageError(f"cannot write {path}: {describe_os_error(e)}") from e

@@ -181,7 +181,7 @@ class _DiskFile:
         return self._f.tell()
 
     def flush(self) -> None:
-        pass  # unbuffered; atomic_path fsyncs the finished file
+        pass  # unbuffered: every write has reached the kernel (or failed) already
 
     def close(self) -> None:
         self._f.close()
@@ -221,8 +221,10 @@ class ShardWriter:
         self.guard = guard
         compression_args(compression)  # an unknown name fails before a file exists
         self._done: tuple[str, int] | None = None  # (sha256, bytes) of the checked file
-        # a unique temporary name (two writers never share one), fsync, _check, then the rename
-        self._put = atomic_path(self.path, check=self._check)
+        # a unique temporary name (two writers never share one), _check, then the rename; no
+        # fsync: the manifest's sha256 of every shard, which verify checks, catches a shard a
+        # power cut tore, and fsync cost 0.4 s of wall time per 300 MB shard
+        self._put = atomic_path(self.path, check=self._check, durable=False)
         self.tmp = self._put.__enter__()
         self.f = self._io = None
         try:
@@ -312,7 +314,7 @@ class ShardWriter:
             self.abort(e)
             raise
         put, self._put = self._put, None
-        put.__exit__(None, None, None)  # fsync, _check, rename; on failure the temp goes
+        put.__exit__(None, None, None)  # _check, rename; on failure the temp goes
         assert self._done is not None
         sha, size = self._done
         return ShardInfo(self.path.name, self.split, self.n, sha, size)
