@@ -163,9 +163,13 @@ def test_a_killed_run_leaves_no_worker_and_no_stale_lock(root: Path, clean: Path
     run = _enroll(*_synth_args(root, out, "--workers", "2"))
     try:
         _wait_for(lambda: _holds_lock(d, run.pid))
-        _wait_for(lambda: len(list(d.glob(".enroll-tmp-*"))) >= 2)  # both workers writing
+        # a shard being written and both workers up (two temporary files at once is a window
+        # a fast machine can miss: a shard of 8 samples takes a fraction of a second)
+        _wait_for(
+            lambda: list(d.glob(".enroll-tmp-*")) and len(_children(run.pid)) >= 2, every=0.005
+        )
         workers = _children(run.pid)
-        assert workers
+        assert len(workers) >= 2
     finally:
         run.kill()
         run.communicate()
