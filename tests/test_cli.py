@@ -164,17 +164,30 @@ def test_mock_calibration_then_capture_uses_it(
     assert code == 1 and "another camera" in err
 
 
-@pytest.mark.parametrize("after_s", [0.05, 0.3])
-def test_ctrl_c_while_the_command_starts_is_one_line(tmp_path: Path, after_s: float) -> None:
-    """A Ctrl-C while the CLI's libraries load (seconds on a busy machine) is one line, exit 130;
-    the entry point must import the CLI inside its handler."""
+def _maps(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/maps").read_text()
+    except OSError:
+        return ""
+
+
+@pytest.mark.skipif(not Path("/proc/self/maps").exists(), reason="reads /proc/PID/maps")
+@pytest.mark.parametrize("loading", ["numpy", "open3d"])
+def test_ctrl_c_while_the_command_starts_is_one_line(tmp_path: Path, loading: str) -> None:
+    """A Ctrl-C while the CLI's libraries load (seconds on a busy machine) is one line; the
+    entry point must import the CLI inside its handler. The signal goes once the library
+    `loading` is mapped into the process, so it lands inside that import whatever the
+    machine's speed (before it, Python's own start-up has no handler of enroll's to run)."""
     run = subprocess.Popen(
         [sys.executable, "-m", "enroll", "info", "--root", str(tmp_path)],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
     )
-    time.sleep(after_s)  # importing open3d, h5py and cv2 takes longer than this
+    t = time.monotonic()
+    while loading not in _maps(run.pid) and run.poll() is None and time.monotonic() - t < 60:
+        time.sleep(0.002)
+    assert run.poll() is None, "the command ended before it was interrupted"
     run.send_signal(signal.SIGINT)
     _, e = run.communicate(timeout=60)
     # 130, or death by SIGINT itself (what a shell also shows as 130): CPython re-raises the
