@@ -242,7 +242,7 @@ class Mesh:
     """Build the object's model: a closed, coloured triangle mesh (object frame, metres) fused
     from every aligned sequence, as <object>/mesh.ply and mesh.glb, with mesh.json saying how it
     was made and from which alignment. Run it again after the alignment changes (the mesh is then
-    stale, and export refuses it)."""
+    stale: enroll info says so, and export bop builds it anew)."""
 
     object: str
     """Name of the object."""
