@@ -32,10 +32,9 @@ OPTS = ["--n", "240", "--crop", "128", "--shard-size", "40", "--workers", "2"]
 
 
 def enroll(*args: str) -> subprocess.Popen:
-    code = "import sys; from enroll.cli import main; sys.exit(main())"
     env = {**os.environ, "PYTHONPATH": str(ROOT), "COLUMNS": "200"}
     return subprocess.Popen(
-        [sys.executable, "-c", code, *args], cwd=ROOT, env=env, text=True,
+        [sys.executable, "-m", "enroll", *args], cwd=ROOT, env=env, text=True,
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
     )  # fmt: skip
 

@@ -61,10 +61,9 @@ def _files(d: Path) -> list[str]:
 def _enroll(*args: str) -> subprocess.Popen:
     """`enroll ARGS` as its own process (this tree's code), output captured, leading its own
     process group as a command started from a shell does (Ctrl-C signals the whole group)."""
-    code = "import sys; from enroll.cli import main; sys.exit(main())"
     env = {**os.environ, "PYTHONPATH": str(REPO), "COLUMNS": "200"}
     return subprocess.Popen(
-        [sys.executable, "-c", code, *args], cwd=REPO, env=env, text=True,
+        [sys.executable, "-m", "enroll", *args], cwd=REPO, env=env, text=True,
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
     )  # fmt: skip
 
